@@ -1,0 +1,2 @@
+"""avr: JAX-vectorised active perception as POMDPs."""
+__version__ = "0.1.0"

@@ -1,0 +1,318 @@
+"""POMDP and MOMDP models as frozen pytrees, with sparse (padded) successor lists.
+
+Axis glossary (see docs/axes.md): A actions, S flat states, O observations, X observed state
+values, Y hidden state values, K successor slots per (a, s) row, N alpha vectors, B belief points.
+
+One representation serves both model kinds. A `MOMDP` has an observed component x and a hidden
+component y; a flat POMDP is the special case X = 1, Y = S (`as_momdp`). Successors of (a, x, y)
+are a padded list of (x', y', p) triples — padding slots have p = 0 and point at (x, y) itself —
+so RockSample_7_8 (12,545 states, K = 1) needs a few hundred KB instead of the 8 GB of a dense
+[A, S, S] tensor.
+
+Construction goes through `make_pomdp` / `make_momdp` (NumPy, host side), which validate every row
+and raise `ModelError` naming the action and state, before anything reaches jit.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import numpy as np
+from flax import struct
+
+# Rows of a stochastic matrix must sum to 1 within this. Files in the wild print 3-6 decimals
+# (Hallway's rows sum to 1 +- 1e-4), so a tighter tolerance rejects real problems.
+ROW_SUM_TOL = 1e-3
+
+
+class ModelError(ValueError):
+    """A model is malformed: the message names the array, action and state."""
+
+
+@struct.dataclass
+class MOMDP:
+    """Mixed-observability POMDP: x observed, y hidden.
+
+    Successor lists are padded to K slots; a slot with next_prob 0 is padding.
+    """
+    next_x: np.ndarray        # [A, X, Y, K] int32   x' of each successor slot
+    next_y: np.ndarray        # [A, X, Y, K] int32   y' of each successor slot
+    next_prob: np.ndarray     # [A, X, Y, K] float32 p(x', y' | x, y, a)
+    observation: np.ndarray   # [A, X, Y, O] float32 p(o | a, x', y')  (end-state conditioned)
+    reward: np.ndarray        # [A, X, Y]    float32 expected immediate reward R(x, y, a)
+    initial_x: np.ndarray     # [X] float32  distribution of the initial observed value
+    initial_y: np.ndarray     # [X, Y] float32  initial belief over y given each x
+    discount: float = struct.field(pytree_node=False)
+    # Names are metadata for I/O and printing; tuples so that the pytree stays hashable-static.
+    action_names: tuple = struct.field(pytree_node=False, default=())
+    observation_names: tuple = struct.field(pytree_node=False, default=())
+    x_names: tuple = struct.field(pytree_node=False, default=())
+    y_names: tuple = struct.field(pytree_node=False, default=())
+
+    @property
+    def num_actions(self) -> int:
+        return int(self.next_prob.shape[0])
+
+    @property
+    def num_x(self) -> int:
+        return int(self.next_prob.shape[1])
+
+    @property
+    def num_y(self) -> int:
+        return int(self.next_prob.shape[2])
+
+    @property
+    def num_successors(self) -> int:
+        return int(self.next_prob.shape[3])
+
+    @property
+    def num_observations(self) -> int:
+        return int(self.observation.shape[3])
+
+    @property
+    def num_states(self) -> int:
+        return self.num_x * self.num_y
+
+
+@struct.dataclass
+class POMDP:
+    """Flat POMDP with padded successor lists (padding slots have next_prob 0)."""
+    next_state: np.ndarray    # [A, S, K] int32   s' of each successor slot
+    next_prob: np.ndarray     # [A, S, K] float32 p(s' | s, a)
+    observation: np.ndarray   # [A, S, O] float32 p(o | s', a)
+    reward: np.ndarray        # [A, S]    float32 expected R(s, a) (over s', o when given R(s,a,s',o))
+    initial_belief: np.ndarray  # [S] float32
+    discount: float = struct.field(pytree_node=False)
+    action_names: tuple = struct.field(pytree_node=False, default=())
+    observation_names: tuple = struct.field(pytree_node=False, default=())
+    state_names: tuple = struct.field(pytree_node=False, default=())
+
+    @property
+    def num_actions(self) -> int:
+        return int(self.next_prob.shape[0])
+
+    @property
+    def num_states(self) -> int:
+        return int(self.next_prob.shape[1])
+
+    @property
+    def num_successors(self) -> int:
+        return int(self.next_prob.shape[2])
+
+    @property
+    def num_observations(self) -> int:
+        return int(self.observation.shape[2])
+
+
+@struct.dataclass
+class AlphaVectors:
+    """A value function / policy as alpha vectors, each owned by one observed value x.
+
+    For a flat POMDP all vectors have x = 0 and Y = S. This is what SARSOP's .policy file holds.
+    """
+    values: np.ndarray   # [N, Y] float32
+    action: np.ndarray   # [N] int32
+    x: np.ndarray        # [N] int32  observed value the vector belongs to (SARSOP's obsValue)
+
+    @property
+    def num_vectors(self) -> int:
+        return int(self.values.shape[0])
+
+
+# ----------------------------------------------------------------------------------------------
+# Construction and validation (host side, NumPy).
+
+def _check_finite_nonneg(name: str, arr: np.ndarray, index_names: Sequence[str]) -> None:
+    bad = ~np.isfinite(arr) | (arr < 0)
+    if bad.any():
+        idx = tuple(int(i) for i in np.argwhere(bad)[0])
+        where = ", ".join(f"{n}={i}" for n, i in zip(index_names, idx))
+        raise ModelError(f"{name}: entry at {where} is {arr[idx]!r} (must be finite and >= 0)")
+
+
+def _check_rows(name: str, sums: np.ndarray, index_names: Sequence[str], tol: float) -> None:
+    bad = np.abs(sums - 1.0) > tol
+    if bad.any():
+        idx = tuple(int(i) for i in np.argwhere(bad)[0])
+        where = ", ".join(f"{n}={i}" for n, i in zip(index_names, idx))
+        raise ModelError(f"{name}: row at {where} sums to {sums[idx]:.6g}, not 1 (tolerance {tol:g})")
+
+
+def _renormalise(arr: np.ndarray, axis) -> np.ndarray:
+    s = arr.sum(axis=axis, keepdims=True)
+    return arr / np.where(s > 0, s, 1.0)
+
+
+def dense_to_successors(transition: np.ndarray):
+    """Dense [..., S'] rows -> padded successor lists (next [..., K] int32, prob [..., K]).
+
+    K is the largest number of non-zeros in any row (at least 1). Padding points at index 0.
+    """
+    transition = np.asarray(transition, dtype=np.float64)
+    nnz = (transition > 0).sum(axis=-1)
+    k = max(int(nnz.max(initial=1)), 1)
+    # argsort of -p puts the non-zeros first; stable sort keeps ascending ids among them.
+    order = np.argsort(-transition, axis=-1, kind="stable")[..., :k]
+    prob = np.take_along_axis(transition, order, axis=-1)
+    order = np.where(prob > 0, order, 0)
+    return order.astype(np.int32), prob.astype(np.float32)
+
+
+def make_momdp(next_x, next_y, next_prob, observation, reward, initial_x, initial_y, discount,
+               *, action_names=(), observation_names=(), x_names=(), y_names=(),
+               tol: float = ROW_SUM_TOL, source: str = "model") -> MOMDP:
+    """Validate arrays and build a MOMDP. Rows within `tol` of 1 are renormalised exactly.
+
+    `source` (e.g. a file name) prefixes every error message.
+    """
+    next_x = np.asarray(next_x, dtype=np.int64)
+    next_y = np.asarray(next_y, dtype=np.int64)
+    next_prob = np.asarray(next_prob, dtype=np.float64)
+    observation = np.asarray(observation, dtype=np.float64)
+    reward = np.asarray(reward, dtype=np.float64)
+    initial_x = np.asarray(initial_x, dtype=np.float64)
+    initial_y = np.asarray(initial_y, dtype=np.float64)
+    try:
+        if next_prob.ndim != 4:
+            raise ModelError(f"next_prob must be [A, X, Y, K], got shape {next_prob.shape}")
+        a, x, y, _ = next_prob.shape
+        if next_x.shape != next_prob.shape or next_y.shape != next_prob.shape:
+            raise ModelError(f"next_x {next_x.shape}, next_y {next_y.shape} and next_prob "
+                             f"{next_prob.shape} must have one shape [A, X, Y, K]")
+        if observation.ndim != 4 or observation.shape[:3] != (a, x, y):
+            raise ModelError(f"observation must be [A={a}, X={x}, Y={y}, O], got {observation.shape}")
+        if reward.shape != (a, x, y):
+            raise ModelError(f"reward must be [A={a}, X={x}, Y={y}], got {reward.shape}")
+        if initial_x.shape != (x,):
+            raise ModelError(f"initial_x must be [X={x}], got {initial_x.shape}")
+        if initial_y.shape == (y,):
+            initial_y = np.broadcast_to(initial_y, (x, y)).copy()
+        if initial_y.shape != (x, y):
+            raise ModelError(f"initial_y must be [Y={y}] or [X={x}, Y={y}], got {initial_y.shape}")
+        if not (0.0 < float(discount) <= 1.0):
+            raise ModelError(f"discount must be in (0, 1], got {discount!r}")
+        for nm, ids, hi in (("next_x", next_x, x), ("next_y", next_y, y)):
+            bad = (ids < 0) | (ids >= hi)
+            if bad.any():
+                i = tuple(int(v) for v in np.argwhere(bad)[0])
+                raise ModelError(f"{nm}: successor id {ids[i]} out of range [0, {hi}) at "
+                                 f"action={i[0]}, x={i[1]}, y={i[2]}")
+        axes = ("action", "x", "y")
+        _check_finite_nonneg("transition", next_prob, axes + ("slot",))
+        _check_rows("transition", next_prob.sum(-1), axes, tol)
+        _check_finite_nonneg("observation", observation, axes + ("obs",))
+        # Observation rows only matter where some transition can end; rows of unreachable
+        # (a, x', y') may be all-zero in hand-written files, so only reachable rows are checked.
+        reach = np.zeros((a, x, y), dtype=bool)
+        ai = np.broadcast_to(np.arange(a)[:, None, None, None], next_prob.shape)
+        live = next_prob > 0
+        reach[ai[live], next_x[live], next_y[live]] = True
+        obs_sum = observation.sum(-1)
+        _check_rows("observation", np.where(reach, obs_sum, 1.0), ("action", "x'", "y'"), tol)
+        if not np.isfinite(reward).all():
+            i = tuple(int(v) for v in np.argwhere(~np.isfinite(reward))[0])
+            raise ModelError(f"reward: entry at action={i[0]}, x={i[1]}, y={i[2]} is {reward[i]!r}")
+        _check_finite_nonneg("initial_x", initial_x, ("x",))
+        _check_rows("initial_x", np.array(initial_x.sum()), (), tol)
+        _check_finite_nonneg("initial_y", initial_y, ("x", "y"))
+        # Only the rows of x values that can start need to be distributions.
+        _check_rows("initial_y", np.where(initial_x > 0, initial_y.sum(-1), 1.0), ("x",), tol)
+    except ModelError as err:
+        raise ModelError(f"{source}: {err}") from None
+    next_prob = _renormalise(next_prob, -1)
+    observation = np.where(obs_sum[..., None] > 0, _renormalise(observation, -1), observation)
+    return MOMDP(
+        next_x=next_x.astype(np.int32), next_y=next_y.astype(np.int32),
+        next_prob=next_prob.astype(np.float32), observation=observation.astype(np.float32),
+        reward=reward.astype(np.float32), initial_x=(initial_x / initial_x.sum()).astype(np.float32),
+        initial_y=_renormalise(initial_y, -1).astype(np.float32), discount=float(discount),
+        action_names=tuple(action_names), observation_names=tuple(observation_names),
+        x_names=tuple(x_names), y_names=tuple(y_names))
+
+
+def make_pomdp(transition=None, observation=None, reward=None, discount=0.95, initial_belief=None,
+               *, next_state=None, next_prob=None, action_names=(), observation_names=(),
+               state_names=(), tol: float = ROW_SUM_TOL, source: str = "model") -> POMDP:
+    """Validate and build a flat POMDP.
+
+    Give either a dense `transition` [A, S, S'] or padded lists `next_state`/`next_prob` [A, S, K].
+    observation [A, S', O], reward [A, S], initial_belief [S] (uniform when None).
+    """
+    if transition is not None:
+        transition = np.asarray(transition, dtype=np.float64)
+        if transition.ndim != 3 or transition.shape[1] != transition.shape[2]:
+            raise ModelError(f"{source}: transition must be [A, S, S], got {transition.shape}")
+        next_state, next_prob = dense_to_successors(transition)
+    if next_state is None or next_prob is None:
+        raise ModelError(f"{source}: give a transition tensor or next_state/next_prob lists")
+    next_state = np.asarray(next_state)
+    next_prob = np.asarray(next_prob)
+    observation = np.asarray(observation)
+    reward = np.asarray(reward)
+    s = next_prob.shape[1] if next_prob.ndim == 3 else -1
+    if initial_belief is None:
+        initial_belief = np.full((max(s, 1),), 1.0 / max(s, 1))
+    if next_prob.ndim != 3:
+        raise ModelError(f"{source}: next_prob must be [A, S, K], got {next_prob.shape}")
+    if observation.ndim != 3:
+        raise ModelError(f"{source}: observation must be [A, S, O], got {observation.shape}")
+    if reward.ndim != 2:
+        raise ModelError(f"{source}: reward must be [A, S], got {reward.shape}")
+    m = make_momdp(
+        np.zeros_like(next_state)[:, None], next_state[:, None], next_prob[:, None],
+        observation[:, None], reward[:, None], np.ones(1), np.asarray(initial_belief)[None],
+        discount, action_names=action_names, observation_names=observation_names,
+        y_names=state_names, tol=tol, source=source)
+    return POMDP(next_state=m.next_y[:, 0], next_prob=m.next_prob[:, 0],
+                 observation=m.observation[:, 0], reward=m.reward[:, 0],
+                 initial_belief=m.initial_y[0], discount=m.discount,
+                 action_names=m.action_names, observation_names=m.observation_names,
+                 state_names=m.y_names)
+
+
+def as_momdp(model) -> MOMDP:
+    """A flat POMDP as a MOMDP with one observed value (X = 1, Y = S); a MOMDP unchanged."""
+    if isinstance(model, MOMDP):
+        return model
+    return MOMDP(
+        next_x=np.zeros_like(np.asarray(model.next_state))[:, None],
+        next_y=np.asarray(model.next_state)[:, None], next_prob=np.asarray(model.next_prob)[:, None],
+        observation=np.asarray(model.observation)[:, None], reward=np.asarray(model.reward)[:, None],
+        initial_x=np.ones(1, np.float32), initial_y=np.asarray(model.initial_belief)[None],
+        discount=model.discount, action_names=model.action_names,
+        observation_names=model.observation_names, x_names=(), y_names=model.state_names)
+
+
+def to_flat(model) -> POMDP:
+    """A MOMDP as a flat POMDP over s = x * Y + y (x-major). A POMDP unchanged."""
+    if isinstance(model, POMDP):
+        return model
+    a, x, y, k = model.next_prob.shape
+    nx, ny = np.asarray(model.next_x), np.asarray(model.next_y)
+    b0 = (np.asarray(model.initial_x)[:, None] * np.asarray(model.initial_y)).reshape(x * y)
+    names = ()
+    if model.x_names and model.y_names:
+        names = tuple(f"{xn}_{yn}" for xn in model.x_names for yn in model.y_names)
+    return POMDP(
+        next_state=(nx * y + ny).reshape(a, x * y, k).astype(np.int32),
+        next_prob=np.asarray(model.next_prob).reshape(a, x * y, k),
+        observation=np.asarray(model.observation).reshape(a, x * y, -1),
+        reward=np.asarray(model.reward).reshape(a, x * y), initial_belief=b0.astype(np.float32),
+        discount=model.discount, action_names=model.action_names,
+        observation_names=model.observation_names, state_names=names)
+
+
+def dense_transition(model) -> np.ndarray:
+    """Dense [A, S, S'] transition of a flat POMDP (tests and small problems only)."""
+    m = to_flat(model)
+    a, s, k = m.next_prob.shape
+    t = np.zeros((a, s, s), dtype=np.float64)
+    ai = np.broadcast_to(np.arange(a)[:, None, None], (a, s, k))
+    si = np.broadcast_to(np.arange(s)[None, :, None], (a, s, k))
+    np.add.at(t, (ai, si, np.asarray(m.next_state)), np.asarray(m.next_prob, dtype=np.float64))
+    return t
+
+
+def num_parameters(model) -> int:
+    """Number of stored floats (for the docs' size comparisons)."""
+    return int(sum(np.asarray(v).size for v in (model.next_prob, model.observation, model.reward)))
