@@ -1,0 +1,116 @@
+"""Observation model Pr(o | viewpoint, hypothesis), counted from noisy simulated scans (as NVP does).
+
+The observation of one scan is the VP-tree's top-ranked hypothesis, coarsened to
+(class, yaw bin): bin b covers yaws within 180/yaw_bins degrees of b * 360/yaw_bins, taken modulo
+the class's symmetry period — a rotationally symmetric class gives one observation whatever the
+yaw (its views carry no yaw), a 2-fold one (period pi) yaw_bins / 2, an asymmetric one yaw_bins. One extra observation, "missed", is a scan in which the
+object's segment was not found (occluded, out of view, too few points). Coarsening keeps the
+model's [A, X, Y, O] observation tensor small enough to solve, and 30-degree yaw steps are rarely
+told apart by the tree anyway (see docs/aor.md).
+
+Axis glossary: V viewpoints, F full hypotheses (class, yaw step), H planner hypotheses (symmetric
+classes merged to one), N scans per (v, f), O observations, K classes.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class ObservationLayout:
+    """Where each class's observations live: ids offset[k] .. offset[k] + size[k] - 1; missed = O - 1."""
+    offset: np.ndarray   # [K] int
+    size: np.ndarray     # [K] int yaw bins within the class's period (1 when symmetric)
+    period: np.ndarray   # [K] float yaw period (0 when symmetric)
+    yaw_bins: int
+
+    @property
+    def num_observations(self) -> int:
+        return int(self.offset[-1] + self.size[-1] + 1)
+
+    @property
+    def missed(self) -> int:
+        return self.num_observations - 1
+
+
+def _periods(yaw_period) -> np.ndarray:
+    return np.array([0.0 if p is None else float(p) for p in yaw_period], np.float64)
+
+
+def observation_layout(yaw_period, yaw_bins: int) -> ObservationLayout:
+    """Layout for classes with the given yaw periods [K] (None or 0: symmetric, pi, 2 pi)."""
+    if yaw_bins < 1:
+        raise ValueError(f"obs.yaw_bins must be >= 1, got {yaw_bins}")
+    period = _periods(yaw_period)
+    size = np.maximum(1, np.round(yaw_bins * period / (2 * np.pi))).astype(np.int64)
+    offset = np.concatenate([[0], np.cumsum(size)[:-1]]).astype(np.int64)
+    return ObservationLayout(offset=offset, size=size, period=period, yaw_bins=int(yaw_bins))
+
+
+def observation_id(layout: ObservationLayout, top_class, top_yaw) -> np.ndarray:
+    """Observation ids of top-ranked (class, yaw [rad]) results; class -1 means missed. [...] -> [...]."""
+    top_class = np.asarray(top_class, np.int64)
+    top_yaw = np.asarray(top_yaw, np.float64)
+    k = np.maximum(top_class, 0)
+    width = 2 * np.pi / layout.yaw_bins
+    period = np.where(layout.period[k] > 0, layout.period[k], 2 * np.pi)
+    b = np.floor(np.mod(top_yaw + width / 2, period) / width).astype(np.int64) % layout.size[k]
+    return np.where(top_class >= 0, layout.offset[k] + b, layout.missed)
+
+
+@dataclass(frozen=True)
+class HypothesisSet:
+    """Planner hypotheses: distinct (class, yaw modulo the class's period) pairs; a symmetric class
+    has one (yaw 0), a 2-fold one the yaw steps in [0, pi)."""
+    hyp_class: np.ndarray    # [H] int
+    hyp_yaw: np.ndarray      # [H] rad
+    full_to_planner: np.ndarray  # [F] int: planner hypothesis of each full (class, yaw step)
+    names: tuple
+
+    @property
+    def num(self) -> int:
+        return int(self.hyp_class.shape[0])
+
+
+def planner_hypotheses(full_class, full_yaw, yaw_period, class_names) -> HypothesisSet:
+    """Merge full hypotheses that a class's symmetry makes identical (their scans are the same up
+    to noise). full_class [F], full_yaw [F] rad, yaw_period [K]."""
+    full_class = np.asarray(full_class, np.int64)
+    full_yaw = np.asarray(full_yaw, np.float64)
+    period = _periods(yaw_period)
+    cls, yaw, names, mapping = [], [], [], np.empty(full_class.shape[0], np.int64)
+    index = {}
+    for f, (c, y) in enumerate(zip(full_class, full_yaw)):
+        y_eq = 0.0 if period[c] == 0 else float(np.mod(y, period[c]))
+        y_eq = 0.0 if np.isclose(y_eq, period[c]) else y_eq
+        key = (int(c), round(y_eq, 6))
+        if key not in index:
+            index[key] = len(cls)
+            cls.append(int(c))
+            yaw.append(y_eq)
+            names.append(class_names[c] if period[c] == 0
+                         else f"{class_names[c]}@{int(round(np.degrees(y_eq))) % 360}")
+        mapping[f] = index[key]
+    return HypothesisSet(np.array(cls, np.int64), np.array(yaw), mapping, tuple(names))
+
+
+def count_observations(obs_ids, full_to_planner, num_planner: int, num_obs: int) -> np.ndarray:
+    """Confusion counts [V, H, O] from observation ids [V, F, N] of N scans per (v, full hypothesis)."""
+    obs_ids = np.asarray(obs_ids, np.int64)
+    v, f, n = obs_ids.shape
+    counts = np.zeros((v, num_planner, num_obs), np.int64)
+    vi = np.broadcast_to(np.arange(v)[:, None, None], obs_ids.shape)
+    hi = np.broadcast_to(np.asarray(full_to_planner)[None, :, None], obs_ids.shape)
+    np.add.at(counts, (vi, hi, obs_ids), 1)
+    return counts
+
+
+def laplace_confusion(counts, alpha: float) -> np.ndarray:
+    """Laplace (add-alpha) smoothing: (n_o + alpha) / (sum_o n_o + alpha O) along the last axis."""
+    counts = np.asarray(counts, np.float64)
+    if alpha <= 0:
+        raise ValueError(f"obs.laplace must be > 0 (a zero count would make an observation "
+                         f"impossible and the belief collapse), got {alpha}")
+    return (counts + alpha) / (counts.sum(-1, keepdims=True) + alpha * counts.shape[-1])

@@ -1,0 +1,207 @@
+"""Value bounds for MOMDPs: blind-policy lower bound, fast informed (FIB) upper bound, the
+sawtooth upper-bound interpolation, and alpha-vector lower-bound evaluation.
+
+Axis glossary: A actions, X observed values, Y hidden values, K successor slots, O observations,
+J distinct successor x' of one x (over all actions), N alpha vectors, C vectors (or points) of one
+owner x, B belief points.
+
+Everything works on a `Prepared` model: the MOMDP's arrays plus host-side index tables that the
+point-based backup needs (which x' each successor slot goes to, as a position j in the list of
+x' reachable from x). A flat POMDP is a MOMDP with X = 1 (`as_momdp`).
+
+Both bounds are computed by value iteration started from a bound that holds trivially
+(R_min / (1 - discount) below, R_max / (1 - discount) above); the backup operators are monotone,
+so every iterate is itself a valid bound and stopping early only loosens it.
+"""
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from avr.pomdp.model import AlphaVectors, MOMDP, ModelError, as_momdp
+
+Array = jax.Array
+
+# Value iteration for the initial bounds stops when the largest change is below this times the
+# reward range / (1 - discount) (f32 carries ~7 digits; 1e-6 of the value scale is at its floor).
+BOUND_ITER_RTOL = 1e-6
+# Safety cap on those iterations (discount 0.95 needs ~300 to reach BOUND_ITER_RTOL).
+BOUND_MAX_ITERS = 5000
+
+
+@struct.dataclass
+class Prepared:
+    """A MOMDP as device arrays plus the successor index tables used by the backups."""
+    next_x: Array       # [A, X, Y, K] int32
+    next_y: Array       # [A, X, Y, K] int32
+    next_prob: Array    # [A, X, Y, K] f32
+    prob_obs: Array     # [A, X, Y, K, O] f32  p(x', y' | x, y, a) * p(o | a, x', y') per slot
+    reward: Array       # [A, X, Y] f32
+    branch: Array       # [A, X, Y, K] int32  j with succ[x, j] == next_x (0 for padding slots)
+    succ: Array         # [X, J] int32  x' reachable from x (padded with x itself)
+    group: Array        # [A, X, Y, K] int32  slot's group (same x') within its row, for FIB
+    initial_x: Array    # [X] f32
+    initial_y: Array    # [X, Y] f32
+    discount: float = struct.field(pytree_node=False)
+    num_groups: int = struct.field(pytree_node=False)      # G: most distinct x' in one row
+    singleton_groups: bool = struct.field(pytree_node=False)  # every live group has one slot
+
+    @property
+    def shape(self):
+        a, x, y, k = self.next_prob.shape
+        return a, x, y, k, int(self.prob_obs.shape[-1]), int(self.succ.shape[1])
+
+
+def prepare(model) -> Prepared:
+    """Host-side: validate the discount and build the index tables. POMDP or MOMDP."""
+    m = as_momdp(model)
+    if not (0.0 < m.discount < 1.0):
+        raise ModelError(f"solver needs a discount in (0, 1) for bounded values, got {m.discount!r}")
+    nx = np.asarray(m.next_x, np.int64)
+    ny = np.asarray(m.next_y, np.int64)
+    p = np.asarray(m.next_prob, np.float32)
+    obs = np.asarray(m.observation, np.float32)
+    a_n, x_n, y_n, k_n = p.shape
+    live = p > 0
+    # reach[x, x']: some action moves x to x' with positive probability.
+    reach = np.zeros((x_n, x_n), dtype=bool)
+    xi = np.broadcast_to(np.arange(x_n)[None, :, None, None], p.shape)
+    reach[xi[live], nx[live]] = True
+    reach[np.arange(x_n), np.arange(x_n)] |= ~reach.any(1)   # keep every row non-empty
+    j_n = int(reach.sum(1).max())
+    succ = np.empty((x_n, j_n), np.int32)
+    for x in range(x_n):
+        r = np.nonzero(reach[x])[0]
+        succ[x] = np.concatenate([r, np.full(j_n - len(r), x)])
+    inv = np.where(reach, np.cumsum(reach, 1) - 1, 0)        # [X, X'] position of x' in succ[x]
+    branch = np.where(live, inv[xi, nx], 0).astype(np.int32)
+    # Groups of slots with the same x' inside one (a, x, y) row (FIB maximises per (x', o)).
+    same = (nx[..., :, None] == nx[..., None, :]) & live[..., :, None] & live[..., None, :]
+    earlier = np.tril(np.ones((k_n, k_n), bool), -1)
+    first = live & ~(same & earlier).any(-1)                 # first live slot of its x'
+    first_rank = np.cumsum(first, -1) - 1
+    # a slot's group = rank of the first slot sharing its x'
+    first_idx = np.argmax(same, -1)                          # first k' with same x' (k' <= k)
+    group = np.where(live, np.take_along_axis(first_rank, first_idx, -1), 0).astype(np.int32)
+    num_groups = max(int(first.sum(-1).max(initial=1)), 1)
+    singleton = bool((same.sum(-1) <= 1).all())
+    prob_obs = p[..., None] * obs[np.arange(a_n)[:, None, None, None], nx, ny]  # [A,X,Y,K,O]
+    return Prepared(
+        next_x=jnp.asarray(nx, jnp.int32), next_y=jnp.asarray(ny, jnp.int32),
+        next_prob=jnp.asarray(p), prob_obs=jnp.asarray(prob_obs, jnp.float32),
+        reward=jnp.asarray(m.reward, jnp.float32), branch=jnp.asarray(branch),
+        succ=jnp.asarray(succ), group=jnp.asarray(group),
+        initial_x=jnp.asarray(m.initial_x, jnp.float32),
+        initial_y=jnp.asarray(m.initial_y, jnp.float32), discount=float(m.discount),
+        num_groups=num_groups, singleton_groups=singleton)
+
+
+def _value_scale(pm: Prepared) -> Array:
+    r = pm.reward
+    return (jnp.max(r) - jnp.min(r) + 1e-6) / (1.0 - pm.discount)
+
+
+def _expect_next(pm: Prepared, value: Array) -> Array:
+    """sum_k p(x', y' | x, y, a) value[a, x', y'] for a value per action. [A, X, Y] -> [A, X, Y]."""
+    a_idx = jnp.arange(value.shape[0])[:, None, None, None]
+    return jnp.sum(pm.next_prob * value[a_idx, pm.next_x, pm.next_y], axis=-1)
+
+
+def _iterate(step, init, scale, max_iters):
+    def cond(c):
+        i, _, delta = c
+        return (i < max_iters) & (delta > BOUND_ITER_RTOL * scale)
+
+    def body(c):
+        i, q, _ = c
+        q2 = step(q)
+        return i + 1, q2, jnp.max(jnp.abs(q2 - q))
+
+    _, q, _ = jax.lax.while_loop(cond, body, (0, init, jnp.asarray(jnp.inf, init.dtype)))
+    return q
+
+
+@partial(jax.jit, static_argnames=("max_iters",))
+def blind_lower(pm: Prepared, max_iters: int = BOUND_MAX_ITERS) -> Array:
+    """Value of each blind policy "always a": alpha[a] = R_a + discount T_a alpha[a]. -> [A, X, Y].
+
+    Iterated up from min(R) / (1 - discount), so each iterate is a lower bound of the policy value.
+    """
+    init = jnp.full(pm.reward.shape, jnp.min(pm.reward) / (1.0 - pm.discount))
+    a_idx = jnp.arange(pm.reward.shape[0])[:, None, None, None]
+
+    def step(q):
+        return pm.reward + pm.discount * jnp.sum(pm.next_prob * q[a_idx, pm.next_x, pm.next_y], -1)
+
+    return _iterate(step, init, _value_scale(pm), max_iters)
+
+
+@partial(jax.jit, static_argnames=("max_iters",))
+def fib_upper(pm: Prepared, max_iters: int = BOUND_MAX_ITERS) -> Array:
+    """Fast informed bound Q-values [A, X, Y] (Hauskrecht 2000), observation = (x', o).
+
+    Q(a, s) = R(a, s) + discount sum_{x', o} max_a' sum_{slots to x'} p(s'|s,a) p(o|a,s') Q(a', s').
+    When every (x', o) group of a row has a single slot the max moves inside and FIB equals QMDP,
+    which is computed directly (RockSample: deterministic moves, K = 1).
+    """
+    a_n = pm.reward.shape[0]
+    init = jnp.full(pm.reward.shape, jnp.max(pm.reward) / (1.0 - pm.discount))
+    scale = _value_scale(pm)
+    if pm.singleton_groups:
+        def step(q):
+            v = jnp.max(q, axis=0)                                            # [X, Y]
+            return pm.reward + pm.discount * jnp.sum(pm.next_prob * v[pm.next_x, pm.next_y], -1)
+        return _iterate(step, init, scale, max_iters)
+
+    onehot = jax.nn.one_hot(pm.group, pm.num_groups, dtype=pm.prob_obs.dtype)  # [A,X,Y,K,G]
+
+    def step(q):
+        def per_next_action(a2, best):
+            qn = q[a2][pm.next_x, pm.next_y]                                  # [A, X, Y, K]
+            grouped = jnp.einsum("axyko,axykg->axygo", pm.prob_obs * qn[..., None], onehot)
+            return jnp.maximum(best, grouped)
+        best = jax.lax.fori_loop(0, a_n, per_next_action,
+                                 jnp.full(pm.prob_obs.shape[:3] + (pm.num_groups,
+                                                                    pm.prob_obs.shape[-1]), -jnp.inf))
+        # Groups/observations that never occur have all-zero weights, hence best 0: harmless.
+        return pm.reward + pm.discount * jnp.sum(best, axis=(-2, -1))
+
+    return _iterate(step, init, scale, max_iters)
+
+
+# ----------------------------------------------------------------------------------------------
+# Bound evaluation at a belief.
+
+def lower_value(values: Array, mask: Array, belief: Array) -> Array:
+    """max over valid vectors of belief . alpha. values [C, Y], mask [C], belief [Y] -> []."""
+    return jnp.max(jnp.where(mask, values @ belief, -jnp.inf))
+
+
+def sawtooth_value(corner: Array, points: Array, point_value: Array, point_corner: Array,
+                   mask: Array, belief: Array) -> Array:
+    """Sawtooth upper bound (Hauskrecht 2000) at an unnormalised belief [Y].
+
+    corner [Y] upper bounds at the corner beliefs; points [C, Y] normalised beliefs with upper
+    bounds point_value [C] and point_corner [C] = points . corner. Homogeneous of degree 1, so
+    an unnormalised belief p * b gives p * UB(b).
+    UB(b) = b . corner + min(0, min_i phi_i (v_i - points_i . corner)),
+    phi_i = min_{y: points_i(y) > 0} b(y) / points_i(y).
+    """
+    base = belief @ corner
+    ratio = jnp.min(jnp.where(points > 0, belief[None, :] / jnp.where(points > 0, points, 1.0),
+                              jnp.inf), axis=-1)                              # [C]
+    gain = jnp.where(mask, ratio * (point_value - point_corner), 0.0)
+    return base + jnp.minimum(0.0, jnp.min(gain, initial=0.0))
+
+
+def value_lower(alphas: AlphaVectors, x, belief_y) -> float:
+    """Lower bound max_{alpha owned by x} belief_y . alpha (NumPy; -inf if x owns no vector)."""
+    values = np.asarray(alphas.values)
+    own = np.asarray(alphas.x) == int(x)
+    if not own.any():
+        return float("-inf")
+    return float(np.max(values[own] @ np.asarray(belief_y, values.dtype)))

@@ -1,0 +1,122 @@
+"""Monte-Carlo evaluation of an alpha-vector policy: jitted rollouts, vmapped over episodes.
+
+One episode (all on device, `lax.scan` over time):
+    x0 ~ initial_x, y0 ~ initial_y[x0], the agent's belief b0 = initial_y[x0];
+    each step: a = policy(x, b) (greedy alpha vector, or one-step lookahead);
+               r = R(x, y, a) for the true state, accumulated as gamma^t r;
+               (x', y') ~ the padded successor list of (a, x, y);
+               o ~ observation[a, x', y'];
+               b <- momdp_belief_update(x, b, a, x', o);  x <- x'.
+A flat POMDP runs as a MOMDP with X = 1 (`as_momdp`). This is what SARSOP's simulator reports:
+the mean discounted return over episodes with a 95% normal confidence interval.
+
+Keys: the caller's key is split into one key per episode; inside an episode the initial state
+uses one half and step t uses `fold_in(other half, t)`, split into transition and observation keys.
+"""
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from avr.pomdp.belief import momdp_belief_update
+from avr.pomdp.model import MOMDP, as_momdp
+from avr.pomdp.policy import Policy, best_action, lookahead_action, prepare_policy, step_floats
+
+Array = jax.Array
+
+# z value of a two-sided 95% normal interval.
+Z_95 = 1.96
+
+
+def _episode(model: MOMDP, policy: Policy, key: Array, horizon: int, lookahead: bool) -> Array:
+    """Discounted return of one episode. -> []"""
+    key_init, key_run = jax.random.split(key)
+    key_x, key_y = jax.random.split(key_init)
+    x0 = jax.random.categorical(key_x, jnp.log(model.initial_x))
+    y0 = jax.random.categorical(key_y, jnp.log(model.initial_y[x0]))
+    belief0 = model.initial_y[x0]                                            # [Y]
+
+    def step(carry, t):
+        x, y, belief, weight, total = carry
+        key_step = jax.random.fold_in(key_run, t)
+        key_next, key_obs = jax.random.split(key_step)
+        if lookahead:
+            action = lookahead_action(model, policy, x, belief)
+        else:
+            action = best_action(policy, x, belief)
+        total = total + weight * model.reward[action, x, y]
+        slot = jax.random.categorical(key_next, jnp.log(model.next_prob[action, x, y]))
+        x_next = model.next_x[action, x, y, slot]
+        y_next = model.next_y[action, x, y, slot]
+        obs = jax.random.categorical(key_obs, jnp.log(model.observation[action, x_next, y_next]))
+        belief, _ = momdp_belief_update(model, x, belief, action, x_next, obs)
+        return (x_next, y_next, belief, weight * model.discount, total), None
+
+    carry0 = (x0, y0, belief0, jnp.float32(1.0), jnp.float32(0.0))
+    (_, _, _, _, total), _ = jax.lax.scan(step, carry0, jnp.arange(horizon))
+    return total
+
+
+@partial(jax.jit, static_argnames=("episodes", "horizon", "lookahead", "batch_size"))
+def _rollouts(model: MOMDP, policy: Policy, key: Array, episodes: int, horizon: int,
+              lookahead: bool, batch_size: int) -> Array:
+    """Returns [E]. Episodes run vmapped in chunks of `batch_size` (bounds the temporaries)."""
+    keys = jax.random.split(key, episodes)                                   # [E, 2]
+    run = lambda k: _episode(model, policy, k, horizon, lookahead)
+    if batch_size >= episodes:
+        return jax.vmap(run)(keys)
+    return jax.lax.map(run, keys, batch_size=batch_size)
+
+
+# Temporaries of one vmapped chunk of episodes are kept below this many floats (256 MB).
+CHUNK_FLOATS = 1 << 26
+
+
+def batch_size_for(model: MOMDP, policy: Policy, episodes: int, lookahead: bool) -> int:
+    """How many episodes to vmap at once so that one step's temporaries fit CHUNK_FLOATS."""
+    per_episode = step_floats(policy, model.num_actions, model.num_observations, lookahead)
+    per_episode += model.num_x * model.num_y if lookahead else 4 * model.num_y
+    return int(max(1, min(episodes, CHUNK_FLOATS // max(per_episode, 1))))
+
+
+def _as_device_momdp(model) -> MOMDP:
+    """as_momdp with names dropped: names are static pytree metadata and would key the jit cache."""
+    m = as_momdp(model)
+    return m.replace(action_names=(), observation_names=(), x_names=(), y_names=())
+
+
+def episode_returns(model, alphas, key: Array, *, episodes: int = 1000, horizon: int = 100,
+                    lookahead: bool = False) -> np.ndarray:
+    """Discounted return of each of `episodes` rollouts of `horizon` steps. -> [episodes] float64.
+
+    `alphas` is an AlphaVectors (validated against the model here) or a prepared `Policy`.
+    """
+    if episodes < 1 or horizon < 0:
+        raise ValueError(f"need episodes >= 1 and horizon >= 0, got {episodes} and {horizon}")
+    momdp = _as_device_momdp(model)
+    policy = alphas if isinstance(alphas, Policy) else prepare_policy(momdp, alphas)
+    batch = batch_size_for(momdp, policy, int(episodes), bool(lookahead))
+    returns = _rollouts(momdp, policy, key, episodes=int(episodes), horizon=int(horizon),
+                        lookahead=bool(lookahead), batch_size=batch)
+    return np.asarray(returns, dtype=np.float64)
+
+
+def summarise(returns: np.ndarray) -> dict:
+    """Mean, sample std and the 95% interval mean +- 1.96 std / sqrt(n) of per-episode returns."""
+    returns = np.asarray(returns, dtype=np.float64)
+    n = returns.shape[0]
+    mean = float(returns.mean())
+    std = float(returns.std(ddof=1)) if n > 1 else 0.0
+    half = Z_95 * std / np.sqrt(n)
+    return {"mean": mean, "ci_low": float(mean - half), "ci_high": float(mean + half),
+            "episodes": int(n), "std": std}
+
+
+def simulate(model, alphas, key: Array, *, episodes: int = 1000, horizon: int = 100,
+             lookahead: bool = False) -> dict:
+    """Simulated discounted return: dict(mean, ci_low, ci_high, episodes, std)."""
+    return summarise(episode_returns(model, alphas, key, episodes=episodes, horizon=horizon,
+                                     lookahead=lookahead))

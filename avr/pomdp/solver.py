@@ -1,0 +1,630 @@
+"""Point-based POMDP / MOMDP solver in JAX, in the manner of SARSOP (Kurniawati, Hsu, Lee 2008).
+
+Lower bound: alpha vectors, each owned by one observed value x (vector length Y, not X * Y).
+Upper bound: fast-informed-bound corner values plus a sawtooth point set, also per x.
+Sampling: batches of B forward trials from b0, guided by the bounds (action by upper bound,
+(x', o) by weighted excess gap), then point-based backups of both bounds back along the trial
+paths. One forward + backward round over B trials is one jitted call; the host loop between
+rounds checks time and the gap at b0, reports progress, prunes and grows the buffers.
+
+Axis glossary: A actions, X observed values, Y hidden values, K successor slots, O observations,
+J distinct successor x' of one x, N alpha-vector capacity, C per-owner vector capacity,
+M point capacity, P per-owner point capacity, B trials / belief points, T depth.
+
+Flat POMDPs whose reachable beliefs always live inside one block of states (RockSample: the robot
+position is never uncertain; Tag: likewise) are solved as the equivalent MOMDP found by
+`observed_blocks`; the alpha vectors are mapped back to full-length flat vectors at the end.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from functools import partial
+from typing import Callable, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from avr.pomdp.bounds import Prepared, blind_lower, fib_upper, prepare
+from avr.pomdp.model import AlphaVectors, MOMDP, POMDP, ModelError, as_momdp
+
+Array = jax.Array
+
+# Trials per jitted round and their depth limit (static shapes; a round must stay well under a
+# second on a CPU so that the timeout is honoured).
+DEFAULT_TRIALS = 8
+DEFAULT_DEPTH = 64
+# Target gap of a trial = KAPPA * (current gap at b0), times a random factor in [KAPPA_SPREAD, 1]
+# per trial so that concurrent trials stop at different depths (SARSOP/HSVI: eps gamma^-t).
+KAPPA = 0.5
+KAPPA_SPREAD = 0.2
+# A backup is stored only if it moves the bound at its point by more than this times the value
+# scale (R_max - R_min) / (1 - discount): f32 values carry ~7 significant digits.
+IMPROVE_RTOL = 1e-7
+# Initial capacities (grown by doubling) and the fill ratio that triggers pruning / growth.
+INIT_VECTORS = 256
+INIT_POINTS = 256
+INIT_OWNER = 32
+FILL_RATIO = 0.75
+
+
+@struct.dataclass
+class Bounds:
+    """Solver state: the lower-bound alpha vectors and the upper-bound point set, per owner x."""
+    lv: Array        # [N, Y] alpha vector values
+    lb: Array        # [N, Y] belief each vector was created at (its pruning witness)
+    la: Array        # [N] int32 action
+    lown: Array      # [N] int32 owner x
+    ln: Array        # [] int32 used vectors
+    lidx: Array      # [X, C] int32 positions in lv of the vectors owned by x
+    lcnt: Array      # [X] int32
+    pb: Array        # [M, Y] normalised belief of each upper-bound point
+    pv: Array        # [M] upper bound there
+    pc: Array        # [M] pb . corner[owner]
+    pown: Array      # [M] int32
+    pn: Array        # [] int32
+    pidx: Array      # [X, P] int32
+    pcnt: Array      # [X] int32
+    corner: Array    # [X, Y] upper bound at the corner beliefs (FIB)
+    overflow: Array  # [] bool: some insertion was dropped for lack of room
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    alphas: AlphaVectors
+    lower: float
+    upper: float
+    time_s: float
+    num_alpha: int
+    history: list = field(default_factory=list)
+
+
+# ----------------------------------------------------------------------------------------------
+# The backup kernel at one belief point.
+
+def _owner_block(st: Bounds, owners: Array, single_x: bool):
+    """Vectors of the given owners. owners [J] -> values [J, C, Y], mask [J, C], index [J, C]."""
+    if single_x:   # X == 1: every vector is owned by x = 0, no gather needed
+        n = st.lv.shape[0]
+        idx = jnp.broadcast_to(jnp.arange(n), (owners.shape[0], n))
+        mask = idx < st.ln
+        return st.lv[None], mask, idx
+    idx = st.lidx[owners]                                                   # [J, C]
+    mask = jnp.arange(idx.shape[1])[None] < st.lcnt[owners][:, None]
+    return st.lv[idx], mask, idx
+
+
+def _point_block(st: Bounds, owners: Array, single_x: bool):
+    """Upper-bound points of the given owners -> beliefs [J, P, Y], value, corner, mask [J, P]."""
+    if single_x:
+        m = st.pb.shape[0]
+        mask = jnp.broadcast_to(jnp.arange(m) < st.pn, (owners.shape[0], m))
+        return st.pb[None], st.pv[None], st.pc[None], mask
+    idx = st.pidx[owners]
+    mask = jnp.arange(idx.shape[1])[None] < st.pcnt[owners][:, None]
+    return st.pb[idx], st.pv[idx], st.pc[idx], mask
+
+
+def _sawtooth(corner, points, pval, pcorner, mask, beliefs):
+    """Sawtooth UB for many unnormalised beliefs of one owner.
+
+    corner [Y], points [P, Y], pval/pcorner/mask [P], beliefs [R, Y] -> [R].
+    """
+    base = beliefs @ corner
+    safe = jnp.where(points > 0, points, 1.0)
+    ratio = jnp.min(jnp.where(points[None] > 0, beliefs[:, None, :] / safe[None], jnp.inf),
+                    axis=-1)                                                # [R, P]
+    gain = jnp.where(mask[None], ratio * (pval - pcorner)[None], 0.0)
+    return base + jnp.minimum(0.0, jnp.min(gain, axis=-1))
+
+
+def _backup_point(pm: Prepared, st: Bounds, x: Array, belief: Array, single_x: bool):
+    """Bellman backup of both bounds at (x, belief [Y]); also the successor data for sampling."""
+    a_n, _, y_n, k_n, o_n, j_n = pm.shape
+    gamma = pm.discount
+    owners = pm.succ[x]                                                     # [J]
+    po = pm.prob_obs[:, x]                                                  # [A, Y, K, O]
+    br = pm.branch[:, x]                                                    # [A, Y, K]
+    ny = pm.next_y[:, x]                                                    # [A, Y, K]
+    a_ix = jnp.arange(a_n)[:, None, None, None]
+    o_ix = jnp.arange(o_n)[None, None, None, :]
+    # Unnormalised successor beliefs tau[j, a, o, y'] = p(x'_j, o, y' | x, b, a).
+    w = belief[None, :, None, None] * po                                    # [A, Y, K, O]
+    flat = ((br[..., None] * a_n + a_ix) * o_n + o_ix) * y_n + ny[..., None]
+    tau = jnp.zeros(j_n * a_n * o_n * y_n, belief.dtype).at[flat.reshape(-1)].add(w.reshape(-1))
+    tau = tau.reshape(j_n, a_n, o_n, y_n)
+    psucc = tau.sum(-1)                                                     # [J, A, O]
+    live = psucc > 0
+
+    # Lower bound: best vector of owner x'_j for each successor.
+    blk, bmask, _ = _owner_block(st, owners, single_x)                      # [J or 1, C, Y]
+    if single_x:
+        scores = jnp.einsum("jaoy,cy->jaoc", tau, blk[0])
+    else:
+        scores = jnp.einsum("jaoy,jcy->jaoc", tau, blk)
+    scores = jnp.where(bmask[:, None, None, :], scores, -jnp.inf)
+    best = jnp.argmax(scores, axis=-1)                                      # [J, A, O]
+    lo_succ = jnp.where(live, jnp.max(scores, axis=-1), 0.0)
+    if single_x:
+        chosen = blk[0][best]                                               # [J, A, O, Y]
+    else:
+        chosen = blk[jnp.arange(j_n)[:, None, None], best]
+    nxt = chosen[br[..., None], a_ix, o_ix, ny[..., None]]                  # [A, Y, K, O]
+    reward = pm.reward[:, x]                                                # [A, Y]
+    g = reward + gamma * jnp.sum(po * nxt, axis=(-2, -1))                  # [A, Y]
+    rb = reward @ belief                                                    # [A]
+    q_low = rb + gamma * lo_succ.sum(axis=(0, 2))
+    a_low = jnp.argmax(q_low)
+
+    # Upper bound: sawtooth at every successor.
+    pts, pval, pcor, pmask = _point_block(st, owners, single_x)
+    corner = st.corner[owners]                                              # [J, Y]
+    rows = tau.reshape(j_n, a_n * o_n, y_n)
+    if single_x:
+        ub_succ = jax.vmap(lambda c, r: _sawtooth(c, pts[0], pval[0], pcor[0], pmask[0], r))(
+            corner, rows)
+    else:
+        ub_succ = jax.vmap(_sawtooth)(corner, pts, pval, pcor, pmask, rows)
+    ub_succ = jnp.where(live, ub_succ.reshape(j_n, a_n, o_n), 0.0)
+    q_up = rb + gamma * ub_succ.sum(axis=(0, 2))
+
+    # Current bounds at the point itself.
+    own = x[None]
+    hb, hmask, _ = _owner_block(st, own, single_x)
+    lb_here = jnp.max(jnp.where(hmask[0], hb[0] @ belief, -jnp.inf))
+    hp, hv, hc, hpm = _point_block(st, own, single_x)
+    ub_here = _sawtooth(st.corner[x], hp[0], hv[0], hc[0], hpm[0], belief[None])[0]
+    return dict(tau=tau, psucc=psucc, lo_succ=lo_succ, ub_succ=ub_succ, q_low=q_low, q_up=q_up,
+                new_vec=g[a_low], new_act=a_low.astype(jnp.int32), new_low=q_low[a_low],
+                new_up=jnp.max(q_up), lb_here=lb_here, ub_here=ub_here)
+
+
+# ----------------------------------------------------------------------------------------------
+# Insertion into the per-owner buffers (functional, fixed shapes, drops on overflow).
+
+def _append_slots(count_total, cap_total, cnt, cap_owner, owner, ok):
+    """Positions for a batch of new items. owner, ok [B] -> pos [B], slot [B], written [B]."""
+    bsz = owner.shape[0]
+    earlier = jnp.tril(jnp.ones((bsz, bsz), bool), -1)
+    rank = jnp.sum(earlier & (owner[None, :] == owner[:, None]) & ok[None, :], axis=1)
+    slot = cnt[owner] + rank
+    ok_slot = ok & (slot < cap_owner)
+    pos = count_total + jnp.cumsum(ok_slot) - 1
+    written = ok_slot & (pos < cap_total)
+    return pos, slot, written
+
+
+def _dedupe(x, beliefs, ok):
+    """Drop points that repeat an earlier point of the batch (all trials share the root)."""
+    bsz = x.shape[0]
+    same = (x[:, None] == x[None, :]) & (
+        jnp.max(jnp.abs(beliefs[:, None, :] - beliefs[None, :, :]), -1) < 1e-7)
+    earlier = jnp.tril(jnp.ones((bsz, bsz), bool), -1)
+    return ok & ~jnp.any(same & earlier & ok[None, :], axis=1)
+
+
+def _insert_vectors(st: Bounds, vec, belief, act, owner, ok):
+    n_cap, c_cap = st.lv.shape[0], st.lidx.shape[1]
+    if st.lidx.shape[0] == 1:   # X = 1: the flat buffer is the owner's list (lidx unused)
+        c_cap = n_cap
+    pos, slot, written = _append_slots(st.ln, n_cap, st.lcnt, c_cap, owner, ok)
+    tgt = jnp.where(written, pos, n_cap)                                   # out of range: dropped
+    lv = st.lv.at[tgt].set(vec, mode="drop")
+    lb = st.lb.at[tgt].set(belief, mode="drop")
+    la = st.la.at[tgt].set(act, mode="drop")
+    lown = st.lown.at[tgt].set(owner, mode="drop")
+    lidx = st.lidx.at[jnp.where(written, owner, st.lidx.shape[0]), slot].set(pos, mode="drop")
+    lcnt = st.lcnt.at[owner].add(written.astype(jnp.int32))
+    return st.replace(lv=lv, lb=lb, la=la, lown=lown, lidx=lidx, lcnt=lcnt,
+                      ln=st.ln + jnp.sum(written).astype(jnp.int32),
+                      overflow=st.overflow | jnp.any(ok & ~written))
+
+
+def _insert_points(st: Bounds, belief, value, owner, ok):
+    m_cap, p_cap = st.pb.shape[0], st.pidx.shape[1]
+    if st.pidx.shape[0] == 1:
+        p_cap = m_cap
+    pos, slot, written = _append_slots(st.pn, m_cap, st.pcnt, p_cap, owner, ok)
+    tgt = jnp.where(written, pos, m_cap)
+    norm = belief / jnp.maximum(belief.sum(-1, keepdims=True), 1e-30)
+    pc = jnp.sum(norm * st.corner[owner], -1)
+    return st.replace(
+        pb=st.pb.at[tgt].set(norm, mode="drop"), pv=st.pv.at[tgt].set(value, mode="drop"),
+        pc=st.pc.at[tgt].set(pc, mode="drop"), pown=st.pown.at[tgt].set(owner, mode="drop"),
+        pidx=st.pidx.at[jnp.where(written, owner, st.pidx.shape[0]), slot].set(pos, mode="drop"),
+        pcnt=st.pcnt.at[owner].add(written.astype(jnp.int32)),
+        pn=st.pn + jnp.sum(written).astype(jnp.int32),
+        overflow=st.overflow | jnp.any(ok & ~written))
+
+
+def _backup_batch(pm: Prepared, st: Bounds, x, beliefs, valid, tol, single_x):
+    """Back up B points and store the improvements. x [B], beliefs [B, Y], valid [B]."""
+    out = jax.vmap(lambda xx, bb: _backup_point(pm, st, xx, bb, single_x))(x, beliefs)
+    valid = _dedupe(x, beliefs, valid)
+    ok_low = valid & (out["new_low"] > out["lb_here"] + tol)
+    ok_up = valid & (out["new_up"] < out["ub_here"] - tol)
+    st = _insert_vectors(st, out["new_vec"], beliefs, out["new_act"], x, ok_low)
+    st = _insert_points(st, beliefs, out["new_up"], x, ok_up)
+    return st, out
+
+
+# ----------------------------------------------------------------------------------------------
+# One round: B forward trials from the roots, then backups along the paths in reverse.
+
+@partial(jax.jit, static_argnames=("trials", "depth", "single_x"), donate_argnames=("st",))
+def _round(pm: Prepared, st: Bounds, key: Array, root_p: Array, eps: Array, tol: Array,
+           *, trials: int, depth: int, single_x: bool):
+    a_n, x_n, y_n, k_n, o_n, j_n = pm.shape
+    gamma = pm.discount
+    key, k_root, k_eps = jax.random.split(key, 3)
+    x0 = jax.random.categorical(k_root, jnp.log(root_p), shape=(trials,)).astype(jnp.int32)
+    b0 = pm.initial_y[x0]
+    eps_t = eps * jax.random.uniform(k_eps, (trials,), minval=KAPPA_SPREAD, maxval=1.0)
+
+    path_x = jnp.zeros((depth, trials), jnp.int32)
+    path_b = jnp.zeros((depth, trials, y_n), b0.dtype)
+    path_v = jnp.zeros((depth, trials), bool)
+
+    def fwd_cond(c):
+        t, _, _, active, *_ = c
+        return (t < depth) & jnp.any(active)
+
+    def fwd_body(c):
+        t, x, b, active, px, pb, pv, key = c
+        key, k_a, k_o = jax.random.split(key, 3)
+        out = jax.vmap(lambda xx, bb: _backup_point(pm, st, xx, bb, single_x))(x, b)
+        px, pb, pv = px.at[t].set(x), pb.at[t].set(b), pv.at[t].set(active)
+        thresh = eps_t * gamma ** (-t.astype(b.dtype))                      # [B]
+        gap = out["ub_here"] - out["lb_here"]
+        # Action by upper bound (random tie-break), successor by weighted excess gap.
+        q_up = out["q_up"] + 1e-6 * tol * jax.random.uniform(k_a, out["q_up"].shape)
+        act = jnp.argmax(q_up, axis=-1)                                     # [B]
+        sel = lambda arr: jnp.take_along_axis(arr, act[:, None, None, None], axis=2)[:, :, 0]
+        excess = (sel(out["ub_succ"]) - sel(out["lo_succ"])
+                  - sel(out["psucc"]) * (thresh / gamma)[:, None, None])  # [B, J, O]
+        excess = jnp.maximum(excess.reshape(trials, -1), 0.0)
+        has = jnp.any(excess > 0, axis=-1)
+        pick = jax.random.categorical(k_o, jnp.log(jnp.where(has[:, None], excess, 1.0)), axis=-1)
+        j_pick, o_pick = pick // o_n, pick % o_n
+        tau = out["tau"]                                                    # [B, J, A, O, Y]
+        nb = tau[jnp.arange(trials), j_pick, act, o_pick]                   # [B, Y]
+        nb = nb / jnp.maximum(nb.sum(-1, keepdims=True), 1e-30)
+        nx = pm.succ[x, j_pick]
+        active = active & (gap > thresh) & has
+        return t + 1, nx, nb, active, px, pb, pv, key
+
+    init = (jnp.asarray(0), x0, b0, jnp.ones(trials, bool), path_x, path_b, path_v, key)
+    t_end, _, _, _, path_x, path_b, path_v, _ = jax.lax.while_loop(fwd_cond, fwd_body, init)
+
+    def bwd_body(i, st):
+        t = t_end - 1 - i
+        st, _ = _backup_batch(pm, st, path_x[t], path_b[t], path_v[t], tol, single_x)
+        return st
+
+    st = jax.lax.fori_loop(0, t_end, bwd_body, st)
+    return st, t_end
+
+
+@partial(jax.jit, static_argnames=("single_x",))
+def _root_bounds(pm: Prepared, st: Bounds, roots: Array, *, single_x: bool):
+    """Bounds at (x, initial_y[x]) for each root x [R] -> lower [R], upper [R]."""
+    def one(x):
+        b = pm.initial_y[x]
+        blk, mask, _ = _owner_block(st, x[None], single_x)
+        lo = jnp.max(jnp.where(mask[0], blk[0] @ b, -jnp.inf))
+        pts, pv, pc, pm_ = _point_block(st, x[None], single_x)
+        up = _sawtooth(st.corner[x], pts[0], pv[0], pc[0], pm_[0], b[None])[0]
+        return lo, up
+    return jax.vmap(one)(roots)
+
+
+# ----------------------------------------------------------------------------------------------
+# Host side: buffers, pruning, growth.
+
+def _pow2(n: int) -> int:
+    return 1 << max(int(n) - 1, 1).bit_length()
+
+
+def _build_state(pm: Prepared, vectors, points, corner: np.ndarray, n_cap, c_cap, m_cap, p_cap):
+    """Fresh Bounds from host lists. vectors = (values [n, Y], beliefs [n, Y], action, owner);
+    points = (beliefs [m, Y], value [m], owner [m])."""
+    x_n, y_n = corner.shape
+    lv_h, lb_h, la_h, lo_h = vectors
+    n = len(la_h)
+    lv = np.zeros((n_cap, y_n), np.float32); lv[:n] = lv_h
+    lb = np.zeros((n_cap, y_n), np.float32); lb[:n] = lb_h
+    la = np.zeros(n_cap, np.int32); la[:n] = la_h
+    lown = np.zeros(n_cap, np.int32); lown[:n] = lo_h
+    lidx = np.zeros((x_n, c_cap), np.int32)
+    lcnt = np.bincount(lo_h, minlength=x_n).astype(np.int32)
+    order = np.argsort(lo_h, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(lcnt)[:-1]])
+    for x in (np.nonzero(lcnt)[0] if x_n > 1 else ()):   # X = 1 reads the flat buffer
+        lidx[x, :lcnt[x]] = order[starts[x]:starts[x] + lcnt[x]]
+    pb_h, pv_h, po_h = points
+    m = len(pv_h)
+    pb = np.zeros((m_cap, y_n), np.float32); pb[:m] = pb_h
+    pv = np.zeros(m_cap, np.float32); pv[:m] = pv_h
+    pown = np.zeros(m_cap, np.int32); pown[:m] = po_h
+    pc = np.zeros(m_cap, np.float32); pc[:m] = np.sum(pb_h * corner[po_h], -1)
+    pidx = np.zeros((x_n, p_cap), np.int32)
+    pcnt = np.bincount(po_h, minlength=x_n).astype(np.int32)
+    order = np.argsort(po_h, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(pcnt)[:-1]])
+    for x in (np.nonzero(pcnt)[0] if x_n > 1 else ()):
+        pidx[x, :pcnt[x]] = order[starts[x]:starts[x] + pcnt[x]]
+    j = jnp.asarray
+    return Bounds(lv=j(lv), lb=j(lb), la=j(la), lown=j(lown), ln=j(np.int32(n)), lidx=j(lidx),
+                  lcnt=j(lcnt), pb=j(pb), pv=j(pv), pc=j(pc), pown=j(pown), pn=j(np.int32(m)),
+                  pidx=j(pidx), pcnt=j(pcnt), corner=j(corner.astype(np.float32)),
+                  overflow=j(False))
+
+
+def _host_contents(st: Bounds):
+    n, m = int(st.ln), int(st.pn)
+    vec = (np.asarray(st.lv[:n]), np.asarray(st.lb[:n]), np.asarray(st.la[:n]),
+           np.asarray(st.lown[:n]))
+    pts = (np.asarray(st.pb[:m]), np.asarray(st.pv[:m]), np.asarray(st.pown[:m]))
+    return vec, pts
+
+
+def _prune_vectors(vec, pts, initial_y: np.ndarray):
+    """Keep, per owner, the vectors that are best at some witness belief: the beliefs the vectors
+    were created at, the owner's upper-bound points and its initial belief. Any subset of valid
+    lower-bound vectors is still a valid lower bound; each owner keeps at least one vector."""
+    lv, lb, la, lo = vec
+    pb, _, po = pts
+    keep = np.zeros(len(la), bool)
+    for x in np.unique(lo):
+        ids = np.nonzero(lo == x)[0]
+        wit = np.concatenate([lb[ids], pb[po == x], initial_y[x][None]], 0)
+        best = np.argmax(wit @ lv[ids].T, axis=1)
+        keep[ids[np.unique(best)]] = True
+    return tuple(arr[keep] for arr in vec)
+
+
+def _prune_points(pts, cap_per_owner: int):
+    """Keep the newest points of each owner (dropping points only loosens a valid upper bound)."""
+    pb, pv, po = pts
+    keep = np.zeros(len(pv), bool)
+    for x in np.unique(po):
+        ids = np.nonzero(po == x)[0]
+        keep[ids[-cap_per_owner:]] = True
+    return pb[keep], pv[keep], po[keep]
+
+
+def _dominance_filter(values: np.ndarray) -> np.ndarray:
+    """Mask of vectors not pointwise dominated by another (ties keep the first). [n, Y] -> [n]."""
+    n = len(values)
+    keep = np.ones(n, bool)
+    for i in range(n):
+        for j in range(n):
+            if i != j and keep[j] and np.all(values[j] >= values[i]) and (
+                    np.any(values[j] > values[i]) or j < i):
+                keep[i] = False
+                break
+    return keep
+
+
+# ----------------------------------------------------------------------------------------------
+# Flat POMDPs with hidden determinism: find blocks that always contain the belief's support.
+
+def observed_blocks(model: POMDP):
+    """Finest partition of the states such that the support of every reachable belief lies in
+    one block: b0's support is one block, and for each block, action and observation all
+    successors with positive probability lie in one block. Returns block [S] int32, index [S]
+    int32 (position inside the block) and the block sizes."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    ns = np.asarray(model.next_state)
+    p = np.asarray(model.next_prob)
+    obs = np.asarray(model.observation)
+    a_n, s_n, k_n = p.shape
+    o_n = obs.shape[-1]
+    a_ix = np.broadcast_to(np.arange(a_n)[:, None, None, None], (a_n, s_n, k_n, o_n))
+    s_ix = np.broadcast_to(np.arange(s_n)[None, :, None, None], a_ix.shape)
+    o_ix = np.broadcast_to(np.arange(o_n)[None, None, None, :], a_ix.shape)
+    succ = np.broadcast_to(ns[..., None], a_ix.shape)
+    live = (p[..., None] > 0) & (obs[a_ix, succ, o_ix] > 0)
+    a_l, s_l, o_l, n_l = a_ix[live], s_ix[live], o_ix[live], succ[live]
+    init = np.nonzero(np.asarray(model.initial_belief) > 0)[0]
+    label = np.arange(s_n)
+    label[init] = init[0]
+    n_comp = None
+    while True:
+        # Group successors by (block of s, a, o); join each successor to its group's first.
+        key = (label[s_l] * a_n + a_l) * o_n + o_l
+        order = np.lexsort((n_l, key))
+        k_sorted, n_sorted = key[order], n_l[order]
+        start = np.r_[True, k_sorted[1:] != k_sorted[:-1]]
+        head = n_sorted[np.maximum.accumulate(np.where(start, np.arange(len(start)), 0))]
+        rows = np.concatenate([label, n_sorted])
+        cols = np.concatenate([np.arange(s_n), head])
+        rows = np.concatenate([rows, label[n_sorted]])
+        cols = np.concatenate([cols, n_sorted])
+        g = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(s_n, s_n))
+        count, comp = connected_components(g, directed=False)
+        label = comp
+        if count == n_comp:
+            break
+        n_comp = count
+    sizes = np.bincount(label)
+    index = np.zeros(s_n, np.int64)
+    order = np.argsort(label, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    index[order] = np.arange(s_n) - np.repeat(starts, sizes)
+    return label.astype(np.int32), index.astype(np.int32), sizes
+
+
+def blocks_to_momdp(model: POMDP, block: np.ndarray, index: np.ndarray, sizes) -> MOMDP:
+    """The flat POMDP as a MOMDP with x = block, y = position inside the block. Blocks smaller
+    than the largest are padded with unreachable self-looping states (reward 0, zero belief)."""
+    ns = np.asarray(model.next_state)
+    p = np.asarray(model.next_prob, np.float32)
+    obs = np.asarray(model.observation, np.float32)
+    rew = np.asarray(model.reward, np.float32)
+    a_n, s_n, k_n = p.shape
+    o_n = obs.shape[-1]
+    x_n, y_n = len(sizes), int(np.max(sizes))
+    nx = np.broadcast_to(np.arange(x_n)[None, :, None, None], (a_n, x_n, y_n, k_n)).copy()
+    ny = np.broadcast_to(np.arange(y_n)[None, None, :, None], (a_n, x_n, y_n, k_n)).copy()
+    npb = np.zeros((a_n, x_n, y_n, k_n), np.float32)
+    npb[..., 0] = 1.0
+    ob = np.zeros((a_n, x_n, y_n, o_n), np.float32)
+    ob[..., 0] = 1.0
+    rw = np.zeros((a_n, x_n, y_n), np.float32)
+    nx[:, block, index] = block[ns]
+    ny[:, block, index] = index[ns]
+    npb[:, block, index] = p
+    ob[:, block, index] = obs
+    rw[:, block, index] = rew
+    b0 = np.asarray(model.initial_belief, np.float32)
+    init_x = np.bincount(block, weights=b0, minlength=x_n).astype(np.float32)
+    init_y = np.zeros((x_n, y_n), np.float32)
+    init_y[block, index] = b0
+    init_y = init_y / np.maximum(init_y.sum(1, keepdims=True), 1e-30)
+    return MOMDP(next_x=nx.astype(np.int32), next_y=ny.astype(np.int32), next_prob=npb,
+                 observation=ob, reward=rw, initial_x=init_x / init_x.sum(), initial_y=init_y,
+                 discount=model.discount, action_names=model.action_names,
+                 observation_names=model.observation_names)
+
+
+# ----------------------------------------------------------------------------------------------
+# The solver.
+
+def _initial_vectors(pm: Prepared, blind: np.ndarray, initial_y: np.ndarray):
+    """Blind-policy vectors per owner x, without the pointwise-dominated ones."""
+    a_n, x_n, y_n = blind.shape
+    vals, acts, owners = [], [], []
+    for x in range(x_n):
+        keep = _dominance_filter(blind[:, x]) if a_n <= 64 else np.ones(a_n, bool)
+        for a in np.nonzero(keep)[0]:
+            vals.append(blind[a, x]); acts.append(a); owners.append(x)
+    vals = np.asarray(vals, np.float32)
+    owners = np.asarray(owners, np.int32)
+    return vals, initial_y[owners].astype(np.float32), np.asarray(acts, np.int32), owners
+
+
+def solve(model, *, timeout: float = 60.0, precision: float = 1e-3,
+          progress: Optional[Callable[[dict], None]] = None, seed: int = 0,
+          trials: int = DEFAULT_TRIALS, depth: int = DEFAULT_DEPTH) -> SolveResult:
+    """Anytime point-based solve. Stops when upper - lower at b0 <= precision or after timeout s.
+
+    model: POMDP or MOMDP. Returns alpha vectors (lower bound / policy; flat vectors with x = 0 for
+    a POMDP) and the bounds at b0 (for a MOMDP: sum_x p(x) V(x, b_y0(x))).
+    """
+    start = time.perf_counter()
+    flat_map = None
+    if isinstance(model, POMDP):
+        block, index, sizes = observed_blocks(model)
+        if len(sizes) > 1 and int(np.max(sizes)) < model.num_states:
+            flat_map = (block, index, model.num_states)
+            model = blocks_to_momdp(model, block, index, sizes)
+        else:
+            model = as_momdp(model)
+    elif not isinstance(model, MOMDP):
+        raise TypeError(f"solve: expected a POMDP or MOMDP, got {type(model).__name__}")
+    pm = prepare(model)
+    a_n, x_n, y_n, k_n, o_n, j_n = pm.shape
+    single_x = x_n == 1
+    initial_x = np.asarray(pm.initial_x)
+    initial_y = np.asarray(pm.initial_y)
+    roots = np.nonzero(initial_x > 0)[0].astype(np.int32)
+    root_w = initial_x[roots].astype(np.float64)
+
+    blind = np.asarray(blind_lower(pm))                                    # [A, X, Y]
+    corner = np.asarray(fib_upper(pm)).max(0)                              # [X, Y]
+    scale = float((np.max(pm.reward) - np.min(pm.reward) + 1e-6) / (1 - pm.discount))
+    tol = jnp.asarray(IMPROVE_RTOL * scale, jnp.float32)
+    vec = _initial_vectors(pm, blind, initial_y)
+    pts = (np.zeros((0, y_n), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int32))
+    per_round = trials * depth
+    n_cap = _pow2(max(INIT_VECTORS, 2 * len(vec[2]) + per_round))
+    m_cap = _pow2(max(INIT_POINTS, per_round))
+    c_cap = _pow2(max(INIT_OWNER, 2 * np.bincount(vec[3], minlength=x_n).max()))
+    p_cap = INIT_OWNER
+    if single_x:
+        c_cap, p_cap = 1, 1            # unused: the X = 1 kernels read the flat buffers
+    st = _build_state(pm, vec, pts, corner, n_cap, c_cap, m_cap, p_cap)
+    key = jax.random.PRNGKey(seed)
+    history = []
+    roots_j = jnp.asarray(roots)
+
+    def bounds_now():
+        lo, up = _root_bounds(pm, st, roots_j, single_x=single_x)
+        lo, up = np.asarray(lo, np.float64), np.asarray(up, np.float64)
+        return lo, up, float(root_w @ lo), float(root_w @ up)
+
+    lo_r, up_r, lower, upper = bounds_now()
+    while True:
+        now = time.perf_counter() - start
+        rec = dict(time_s=now, lower=lower, upper=upper, num_alpha=int(st.ln))
+        history.append(rec)
+        if progress is not None:
+            progress(rec)
+        if upper - lower <= precision or now >= timeout:
+            break
+        st = _ensure_room(pm, st, initial_y, per_round, single_x)
+        gap_r = np.maximum(up_r - lo_r, 0.0)
+        root_p = np.zeros(x_n, np.float32)
+        root_p[roots] = root_w * np.maximum(gap_r, 1e-12)
+        root_p /= root_p.sum()
+        eps = max(KAPPA * (upper - lower), 0.5 * precision)
+        key, sub = jax.random.split(key)
+        st, _ = _round(pm, st, sub, jnp.asarray(root_p), jnp.asarray(eps, jnp.float32), tol,
+                       trials=trials, depth=depth, single_x=single_x)
+        lo_r, up_r, lower, upper = bounds_now()
+
+    alphas = _export_alphas(st, flat_map, blind)
+    return SolveResult(alphas=alphas, lower=lower, upper=upper,
+                       time_s=time.perf_counter() - start, num_alpha=alphas.num_vectors,
+                       history=history)
+
+
+def _ensure_room(pm: Prepared, st: Bounds, initial_y, per_round: int, single_x: bool) -> Bounds:
+    """Prune and/or grow the buffers so that a round has room (recompiles only on growth)."""
+    n_cap, m_cap = st.lv.shape[0], st.pb.shape[0]
+    c_cap, p_cap = st.lidx.shape[1], st.pidx.shape[1]
+    ln, pn = int(st.ln), int(st.pn)
+    lmax, pmax = int(st.lcnt.max()), int(st.pcnt.max())
+    overflow = bool(st.overflow)
+    need_l = ln + per_round > n_cap or (not single_x and lmax > FILL_RATIO * c_cap)
+    need_p = pn + per_round > m_cap or (not single_x and pmax > FILL_RATIO * p_cap)
+    if not (need_l or need_p or overflow):
+        return st
+    vec, pts = _host_contents(st)
+    if need_l or overflow:
+        vec = _prune_vectors(vec, pts, initial_y)
+    x_n = st.lidx.shape[0]
+    cnt_l = np.bincount(vec[3], minlength=x_n).max()
+    while len(vec[2]) + per_round > FILL_RATIO * n_cap:
+        n_cap *= 2
+    if not single_x:
+        while cnt_l > FILL_RATIO * c_cap / 2 + 1:
+            c_cap *= 2
+        cnt_p = np.bincount(pts[2], minlength=x_n).max() if len(pts[1]) else 0
+        if cnt_p > FILL_RATIO * p_cap:
+            p_cap *= 2
+    while len(pts[1]) + per_round > FILL_RATIO * m_cap:
+        m_cap *= 2
+    return _build_state(pm, vec, pts, np.asarray(st.corner), n_cap, c_cap, m_cap, p_cap)
+
+
+def _export_alphas(st: Bounds, flat_map, blind) -> AlphaVectors:
+    vec, _ = _host_contents(st)
+    lv, _, la, lo = vec
+    if flat_map is None:
+        return AlphaVectors(values=lv.astype(np.float32), action=la.astype(np.int32),
+                            x=lo.astype(np.int32))
+    block, index, s_n = flat_map
+    # Entries outside a vector's block get a value no higher than V* anywhere (the worst
+    # blind-policy value): the vectors stay valid lower bounds on every belief.
+    floor = float(np.min(np.max(blind, axis=0)[block, index]))
+    full = np.full((len(la), s_n), floor, np.float32)
+    for i in range(len(la)):
+        states = np.nonzero(block == lo[i])[0]
+        full[i, states] = lv[i, index[states]]
+    return AlphaVectors(values=full, action=la.astype(np.int32), x=np.zeros(len(la), np.int32))

@@ -1,0 +1,299 @@
+"""Paper 2's planning half: cost terms, observation model, greedy IG, the MOMDP planner, episodes."""
+import itertools
+
+import numpy as np
+import pytest
+
+from avr.aor import obsmodel, task
+
+# Float32 kernels vs float64 references: beliefs and entropies agree to ~1e-6; 1e-5 leaves room.
+F32_TOL = 1e-5
+
+
+# ---------------------------------------------------------------------------------------------
+# Cost terms.
+
+def _rotation_angle(yaw_a, yaw_b):
+    """Angle of R_z(a)^T R_z(b) from its trace, an independent route to eq. 3."""
+    def rz(t):
+        c, s = np.cos(t), np.sin(t)
+        return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    r = rz(yaw_a).T @ rz(yaw_b)
+    return np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1))
+
+
+def test_quaternion_distance_hand_values():
+    deg = np.radians
+    cases = [(0, 0, 0.0), (0, 90, np.pi / 2), (0, 180, np.pi), (30, 330, np.pi / 3),
+             (270, 0, np.pi / 2), (350, 10, deg(20))]
+    for a, b, expected in cases:
+        k = task.quaternion_distance(task.yaw_quaternion(deg(a)), task.yaw_quaternion(deg(b)))
+        assert k == pytest.approx(expected, abs=1e-9), (a, b)
+        assert k == pytest.approx(_rotation_angle(deg(a), deg(b)), abs=1e-7)
+    # q and -q are one rotation: |<p, p_hat>| makes the distance 0.
+    q = task.yaw_quaternion(deg(40))
+    assert task.quaternion_distance(q, -q) == pytest.approx(0.0, abs=1e-7)
+
+
+def test_decision_cost_matrix():
+    # classes: 0 = mug (asymmetric), 1 = bottle (symmetric); hypotheses mug@0, mug@90, mug@180, bottle
+    hyp_class = np.array([0, 0, 0, 1])
+    hyp_yaw = np.radians([0, 90, 180, 0])
+    j = task.decision_cost(hyp_class, hyp_yaw, yaw_period=[2 * np.pi, None], wrong_class_cost=5.0,
+                           orientation_weight=1.0)
+    expected = np.array([
+        [0, np.pi / 2, np.pi, 5],
+        [np.pi / 2, 0, np.pi / 2, 5],
+        [np.pi, np.pi / 2, 0, 5],
+        [5, 5, 5, 0]])
+    np.testing.assert_allclose(j, expected, atol=1e-9)
+    # A symmetric class has no orientation cost even between different yaw labels.
+    j2 = task.decision_cost([1, 1], np.radians([0, 90]), [2 * np.pi, None], 5.0)
+    np.testing.assert_allclose(j2, 0.0, atol=1e-12)
+    # 2-fold symmetry (a box, period pi): 0 vs 150 degrees is 30 degrees away from 180 == 0.
+    j3 = task.decision_cost([0, 0, 0], np.radians([0, 150, 90]), [np.pi], 5.0)
+    np.testing.assert_allclose(j3[0], [0, np.pi / 6, np.pi / 2], atol=1e-9)
+    with pytest.raises(ValueError, match="wrong_class"):
+        task.decision_cost(hyp_class, hyp_yaw, [2 * np.pi, None], wrong_class_cost=3.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Observation model.
+
+def test_laplace_rows_and_counts():
+    counts = np.array([[[8, 2, 0], [1, 1, 8]],
+                       [[0, 0, 10], [5, 5, 0]]])          # [V=2, H=2, O=3]
+    p = obsmodel.laplace_confusion(counts, alpha=1.0)
+    np.testing.assert_allclose(p.sum(-1), 1.0, atol=1e-12)
+    # (n + 1) / (10 + 3), by hand
+    np.testing.assert_allclose(p[0, 0], [9 / 13, 3 / 13, 1 / 13])
+    np.testing.assert_allclose(p[1, 1], [6 / 13, 6 / 13, 1 / 13])
+    np.testing.assert_allclose(obsmodel.laplace_confusion(counts, 0.5)[1, 0],
+                               [0.5 / 11.5, 0.5 / 11.5, 10.5 / 11.5])
+    with pytest.raises(ValueError, match="laplace"):
+        obsmodel.laplace_confusion(counts, 0.0)
+
+
+def test_count_observations_matches_loop():
+    rng = np.random.default_rng(0)
+    ids = rng.integers(0, 5, size=(3, 4, 7))              # [V, F, N]
+    f2p = np.array([0, 0, 1, 2])                          # two full hypotheses merged
+    counts = obsmodel.count_observations(ids, f2p, 3, 5)
+    ref = np.zeros((3, 3, 5), int)
+    for v, f, n in itertools.product(range(3), range(4), range(7)):
+        ref[v, f2p[f], ids[v, f, n]] += 1
+    np.testing.assert_array_equal(counts, ref)
+    assert counts.sum() == ids.size
+
+
+def test_observation_ids_and_hypotheses():
+    two_pi = 2 * np.pi
+    lay = obsmodel.observation_layout([two_pi, None, two_pi, np.pi], yaw_bins=4)
+    # mug: ids 0-3, bottle: 4, third: 5-8, box (period pi): 9-10, missed: 11
+    assert lay.num_observations == 4 + 1 + 4 + 2 + 1 and lay.missed == 11
+    ids = obsmodel.observation_id(lay, [0, 0, 0, 1, 2, -1, 0, 3, 3, 3],
+                                  np.radians([0, 44, 46, 123, 350, 0, 271, 10, 190, 100]))
+    np.testing.assert_array_equal(ids, [0, 0, 1, 4, 5, 11, 3, 9, 9, 10])
+    hs = obsmodel.planner_hypotheses([0, 0, 1, 1, 2, 2, 2], np.radians([0, 90, 0, 90, 0, 90, 180]),
+                                     [two_pi, None, np.pi], ("mug", "bottle", "box"))
+    assert hs.names == ("mug@0", "mug@90", "bottle", "box@0", "box@90")
+    np.testing.assert_array_equal(hs.full_to_planner, [0, 1, 2, 2, 3, 4, 3])
+
+
+# ---------------------------------------------------------------------------------------------
+# Greedy information gain against a brute-force NumPy expectation.
+
+def _entropy_np(p):
+    p = np.asarray(p, np.float64)
+    return -sum(x * np.log(x) for x in p if x > 0)
+
+
+def test_greedy_information_gain_brute_force():
+    import jax.numpy as jnp
+    from avr.aor import baselines
+    rng = np.random.default_rng(1)
+    obs_prob = rng.dirichlet(np.ones(4), size=(3, 5))     # [V, H, O]
+    belief = rng.dirichlet(np.ones(5))
+    ig = np.asarray(baselines.expected_information_gain(jnp.asarray(obs_prob, jnp.float32),
+                                                        jnp.asarray(belief, jnp.float32)))
+    for v in range(3):
+        expected_h = 0.0
+        for o in range(4):
+            joint = [belief[h] * obs_prob[v, h, o] for h in range(5)]
+            p_o = sum(joint)
+            expected_h += p_o * _entropy_np([j / p_o for j in joint])
+        assert ig[v] == pytest.approx(_entropy_np(belief) - expected_h, abs=F32_TOL)
+    # The greedy rule: best positive score, else stop (action V).
+    params = baselines.GreedyParams(obs_prob=jnp.asarray(obs_prob, jnp.float32),
+                                    move_cost=jnp.zeros((3, 3)), beta=1.0)
+    assert int(baselines.greedy_choose(params, 0, jnp.asarray(belief), None, 1)) == int(np.argmax(ig))
+    params = params.replace(move_cost=jnp.full((3, 3), 10.0))
+    assert int(baselines.greedy_choose(params, 0, jnp.asarray(belief), None, 1)) == 3
+
+
+# ---------------------------------------------------------------------------------------------
+# The planner on a hand-checkable instance, against brute-force expectimax.
+
+# Instance: 2 hypotheses (two symmetric classes), 3 viewpoints. v0 is useless (50/50), v1 is
+# (almost) perfectly informative, v2 says the truth 80 % of the time. Deciding blind costs
+# K*/2 = 1; going to v1 costs 0.1 and leaves ~0 error; v2 costs 0.1 per scan and leaves 20 %.
+TINY_OBS = np.array([[[0.5, 0.5], [0.5, 0.5]],
+                     [[0.999, 0.001], [0.001, 0.999]],
+                     [[0.8, 0.2], [0.2, 0.8]]])           # [V=3, H=2, O=2]
+TINY_MOVE = np.full((3, 3), 0.1)
+TINY_DECISION = np.array([[0.0, 2.0], [2.0, 0.0]])
+TINY_DISCOUNT = 0.99
+# The solver's policy must match a depth-limited expectimax; 6 steps is beyond any optimal
+# episode here (each scan costs >= 0.1 and the error to remove is at most 1).
+EXPECTIMAX_DEPTH = 6
+
+
+def _expectimax(obs, move, view, decision, discount, x, b, depth):
+    """Exact finite-depth optimal (value, action) by enumeration; actions as in avr.aor.task."""
+    nv = obs.shape[0]
+    q = [-(move[x, v] + view[v]) for v in range(nv)] if depth > 0 else []
+    if depth > 0:
+        for v in range(nv):
+            for o in range(obs.shape[2]):
+                joint = b * obs[v, :, o]
+                p = joint.sum()
+                if p > 1e-12:
+                    q[v] += discount * p * _expectimax(obs, move, view, decision, discount, v,
+                                                       joint / p, depth - 1)[0]
+    q += list(-(decision @ b))
+    a = int(np.argmax(q))
+    return q[a], a
+
+
+def _tiny_policy(view_cost):
+    from avr.aor import planner
+    model = task.build_momdp(TINY_OBS, TINY_MOVE, view_cost, TINY_DECISION, TINY_DISCOUNT,
+                             initial_x=[1.0, 0.0, 0.0])
+    result = planner.solve_policy(model, timeout=20.0, precision=1e-4)
+    return model, result, planner.make_alpha_policy(result.alphas, TINY_OBS, TINY_MOVE, view_cost,
+                                                    TINY_DECISION, TINY_DISCOUNT)
+
+
+@pytest.mark.parametrize("expensive_v1", [False, True])
+def test_planner_tiny_instance(expensive_v1):
+    import jax.numpy as jnp
+    from avr.aor import planner
+    view_cost = np.array([0.0, 100.0 if expensive_v1 else 0.0, 0.0])
+    model, result, policy = _tiny_policy(view_cost)
+    uniform = np.array([0.5, 0.5])
+    value, action = _expectimax(TINY_OBS, TINY_MOVE, view_cost, TINY_DECISION, TINY_DISCOUNT, 0,
+                                uniform, EXPECTIMAX_DEPTH)
+    assert action == (2 if expensive_v1 else 1)           # the hand-derived answer
+    assert int(planner.alpha_action(policy, 0, jnp.asarray(uniform))) == action
+    # The solver's bounds bracket the exact optimum.
+    assert result.lower <= value + 1e-3 and result.upper >= value - 1e-3
+    if not expensive_v1:
+        # Moved to v1 and saw o = 0 (hypothesis 0): now it stops, deciding hypothesis 0 (action V + 0).
+        post = TINY_OBS[1, :, 0] * uniform
+        post /= post.sum()
+        assert int(planner.alpha_action(policy, 1, jnp.asarray(post))) == 3 + 0
+    else:
+        # Along the v2 route every decision matches expectimax.
+        b = uniform
+        for o in (0, 0, 1):
+            b = TINY_OBS[2, :, o] * b
+            b /= b.sum()
+            _, a_ref = _expectimax(TINY_OBS, TINY_MOVE, view_cost, TINY_DECISION, TINY_DISCOUNT,
+                                   2, b, EXPECTIMAX_DEPTH)
+            assert int(planner.alpha_action(policy, 2, jnp.asarray(b))) == a_ref
+
+
+# ---------------------------------------------------------------------------------------------
+# The episode loop.
+
+def _tables(obs_prob, decision, test_obs, torque, horizon, hyp_class=(0, 1), periods=(0.0, 0.0),
+            true_class=0):
+    import jax.numpy as jnp
+    from avr.aor import evaluate
+    v, h, _ = obs_prob.shape
+    m = test_obs.shape[1]
+    return evaluate.EpisodeTables(
+        obs_prob=jnp.asarray(obs_prob, jnp.float32), decision=jnp.asarray(decision, jnp.float32),
+        torque=jnp.asarray(torque, jnp.float32), test_obs=jnp.asarray(test_obs, jnp.int32),
+        test_centroid=jnp.zeros((v, m, 3)), test_seen=jnp.ones((v, m), bool),
+        centroid_offset=jnp.zeros((v, h, 3)), hyp_class=jnp.asarray(hyp_class, jnp.int32),
+        hyp_yaw=jnp.zeros(h), yaw_period=jnp.asarray(periods, jnp.float32),
+        true_class=jnp.asarray(true_class), true_yaw=jnp.asarray(0.0),
+        true_position=jnp.zeros(3), num_classes=len(periods), horizon=horizon)
+
+
+def test_episode_planner_moves_once_then_stops():
+    import jax
+    import jax.numpy as jnp
+    from avr.aor import evaluate, planner
+    view_cost = np.zeros(3)
+    _, _, policy = _tiny_policy(view_cost)
+    # Truth: hypothesis 0; every test scan reports it (o = 0), except useless v0 which says 1.
+    test_obs = np.array([[1, 1], [0, 0], [0, 0]])
+    torque = np.array([10.0, 20.0, 40.0])
+    tables = _tables(TINY_OBS, TINY_DECISION, test_obs, torque, horizon=5)
+    out = evaluate.run_batch_jit(planner.alpha_choose, policy, tables,
+                                 jax.random.split(jax.random.PRNGKey(0), 1), jnp.array([0]),
+                                 jnp.zeros((1, 3), jnp.int32))
+    assert int(out["steps"][0]) == 2                       # initial scan at v0, then v1
+    assert float(out["torque"][0]) == pytest.approx(30.0)  # ||g||^2 of v0 + v1
+    assert list(np.asarray(out["trace_views"][0][:3])) == [0, 1, -1]
+    assert bool(out["correct"][0]) and int(out["guess"][0]) == 0
+    assert float(out["belief"][0]) == pytest.approx(0.999, abs=F32_TOL)
+
+
+def _greedy_episode_numpy(obs_prob, move, beta, test_obs, torque, decision, x0, offset, horizon):
+    """Reference greedy episode: plain Python loop with float64 NumPy."""
+    v, h, o = obs_prob.shape
+    b = np.full(h, 1.0 / h)
+    visits = np.zeros(v, int)
+
+    def scan_at(view, b):
+        obs = test_obs[view, (offset[view] + visits[view]) % test_obs.shape[1]]
+        visits[view] += 1
+        post = b * obs_prob[view, :, obs]
+        return post / post.sum()
+
+    b, x, steps, energy = scan_at(x0, b), x0, 1, torque[x0]
+    for _ in range(horizon):
+        scores = []
+        for w in range(v):
+            ent = 0.0
+            for oo in range(o):
+                joint = b * obs_prob[w, :, oo]
+                ent += joint.sum() * _entropy_np(joint / joint.sum())
+            scores.append(_entropy_np(b) - ent - beta * move[x, w])
+        w = int(np.argmax(scores))
+        if scores[w] <= 0:
+            break
+        b, x, steps, energy = scan_at(w, b), w, steps + 1, energy + torque[w]
+    return b, steps, energy, int(np.argmin(decision @ b))
+
+
+def test_episode_greedy_matches_numpy_loop():
+    import jax
+    import jax.numpy as jnp
+    from avr.aor import baselines, evaluate
+    rng = np.random.default_rng(3)
+    v, h, o, m = 4, 3, 3, 3
+    obs_prob = rng.dirichlet(np.ones(o) * 0.7, size=(v, h))
+    move = rng.uniform(0.0, 0.2, size=(v, v))
+    test_obs = rng.integers(0, o, size=(v, m))
+    torque = rng.uniform(5, 50, size=v)
+    decision = np.where(np.eye(h) > 0, 0.0, 4.0)
+    tables = _tables(obs_prob, decision, test_obs, torque, horizon=6, hyp_class=(0, 1, 2),
+                     periods=(0.0, 0.0, 0.0))
+    params = baselines.GreedyParams(obs_prob=jnp.asarray(obs_prob, jnp.float32),
+                                    move_cost=jnp.asarray(move, jnp.float32), beta=0.5)
+    x0 = np.array([0, 1, 2, 3])
+    offsets = rng.integers(0, m, size=(4, v))
+    out = evaluate.run_batch_jit(baselines.greedy_choose, params, tables,
+                                 jax.random.split(jax.random.PRNGKey(1), 4), jnp.asarray(x0),
+                                 jnp.asarray(offsets, jnp.int32))
+    for r in range(4):
+        b, steps, energy, guess = _greedy_episode_numpy(obs_prob, move, 0.5, test_obs, torque,
+                                                        decision, x0[r], offsets[r], 6)
+        assert int(out["steps"][r]) == steps
+        assert float(out["torque"][r]) == pytest.approx(energy, rel=F32_TOL)
+        assert int(out["guess"][r]) == guess
+        assert float(out["belief"][r]) == pytest.approx(b[0], abs=F32_TOL)

@@ -1,0 +1,232 @@
+"""The `avr` command: JSON contracts, one-line errors, solve / simulate / convert on small files."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from avr.cli import EXIT_USAGE, example_path, main
+
+GAMMA = 0.95
+# SARSOP's converged Tiger value at b0 (shared/benchmarks/README.md: 19.3711 / 19.3721).
+TIGER_VALUE = 19.3711
+# Our solver stops at precision 1e-3; 0.01 leaves room for its float32 bounds.
+TIGER_VALUE_TOL = 0.01
+# float32 discounted sums of ~10 rewards of size 1.
+SUM_TOL = 1e-4
+
+SOLVE_KEYS = {"lower", "upper", "time_s", "num_alpha", "states", "actions", "observations"}
+SIMULATE_KEYS = {"mean", "ci_low", "ci_high", "episodes"}
+
+TINY_TIGER = """\
+discount: 0.95
+values: reward
+states: tiger-left tiger-right
+actions: listen open-left open-right
+observations: obs-left obs-right
+
+T: listen
+identity
+T: open-left
+uniform
+T: open-right
+uniform
+
+O: listen
+0.85 0.15
+0.15 0.85
+O: open-left
+uniform
+O: open-right
+uniform
+
+R: listen : * : * : * -1
+R: open-left : tiger-left : * : * -100
+R: open-left : tiger-right : * : * 10
+R: open-right : tiger-left : * : * 10
+R: open-right : tiger-right : * : * -100
+"""
+
+ALWAYS_LISTEN_POLICY = """\
+<?xml version="1.0" encoding="ISO-8859-1"?>
+<Policy version="0.1" type="value" model="tiger.pomdp">
+<AlphaVector vectorLength="2" numObsValue="1" numVectors="1">
+<Vector action="0" obsValue="0">-20 -20 </Vector>
+</AlphaVector>
+</Policy>
+"""
+
+
+def run_main(capsys, *argv):
+    code = main(list(map(str, argv)))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def last_json(out: str) -> dict:
+    lines = [ln for ln in out.splitlines() if ln.strip()]
+    return json.loads(lines[-1])
+
+
+def assert_one_line_error(code, err, *fragments):
+    assert code == EXIT_USAGE
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("avr: error: "), err
+    assert "Traceback" not in err
+    for f in fragments:
+        assert f in lines[0], (f, err)
+
+
+@pytest.fixture()
+def tiger_file(tmp_path):
+    path = tmp_path / "tiger.pomdp"
+    path.write_text(TINY_TIGER)
+    return path
+
+
+# ---- no heavy imports, argument errors ------------------------------------------------------
+
+def test_help_is_fast_and_imports_no_jax():
+    code = ("import sys, avr.cli; rc = avr.cli.main(['--help']); "
+            "print('JAX' if 'jax' in sys.modules else 'NOJAX', rc)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.stdout.strip().splitlines()[-1] == "NOJAX 0"
+    assert "solve" in done.stdout and "simulate" in done.stdout and "convert" in done.stdout
+
+
+def test_bad_arguments_give_one_line_errors(capsys, tiger_file):
+    assert_one_line_error(*run_main(capsys, "simulate", tiger_file, "p", "--episodes", "x")[::2],
+                          "--episodes", "'x'")
+    assert_one_line_error(*run_main(capsys, "frobnicate")[::2], "frobnicate")
+    assert_one_line_error(*run_main(capsys, "solve", tiger_file, "--timeout", "-1")[::2],
+                          "--timeout")
+    assert_one_line_error(*run_main(capsys, "solve")[::2], "FILE")
+
+
+def test_missing_file_names_the_file(capsys, tmp_path):
+    missing = tmp_path / "nope.pomdp"
+    assert_one_line_error(*run_main(capsys, "solve", missing, "--json")[::2], str(missing))
+    assert_one_line_error(*run_main(capsys, "convert", missing, tmp_path / "x.pomdpx")[::2],
+                          str(missing))
+
+
+# ---- with the parsers and the solver --------------------------------------------------------
+
+def _need(module, name):
+    mod = pytest.importorskip(module)
+    if not hasattr(mod, name):
+        pytest.skip(f"{module}.{name} not written yet")
+    return mod
+
+
+@pytest.fixture()
+def io():
+    return _need("avr.pomdp.io", "load_model")
+
+
+@pytest.fixture()
+def solver(io):
+    return _need("avr.pomdp.solver", "solve")
+
+
+def test_shipped_tiger_is_the_classic_problem(io):
+    from avr.pomdp.model import dense_transition, to_flat
+    model = to_flat(io.load_model(str(example_path("tiger"))))
+    assert model.discount == pytest.approx(GAMMA)
+    t = dense_transition(model)
+    np.testing.assert_allclose(t[0], np.eye(2))
+    np.testing.assert_allclose(t[1:], 0.5)
+    np.testing.assert_allclose(model.observation[0], [[0.85, 0.15], [0.15, 0.85]])
+    np.testing.assert_allclose(model.observation[1:], 0.5)
+    np.testing.assert_allclose(model.reward, [[-1, -1], [-100, 10], [10, -100]])
+    np.testing.assert_allclose(model.initial_belief, [0.5, 0.5])
+
+
+def test_malformed_file_error_names_file_and_line(io, tmp_path):
+    bad = tmp_path / "bad.pomdp"
+    lines = TINY_TIGER.splitlines()
+    lines[7] = "this is not a pomdp line"           # line 8 of the file
+    bad.write_text("\n".join(lines) + "\n")
+    done = subprocess.run([sys.executable, "-m", "avr.cli", "solve", str(bad), "--json"],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == EXIT_USAGE
+    assert "Traceback" not in done.stderr
+    err_lines = done.stderr.strip().splitlines()
+    assert len(err_lines) == 1, done.stderr
+    assert err_lines[0].startswith(f"avr: error: {bad}:8:"), done.stderr
+    assert done.stdout.strip() == ""
+
+
+def test_solve_json_contract_and_policy_roundtrip(solver, io, capsys, tiger_file, tmp_path):
+    policy = tmp_path / "tiger.policy"
+    code, out, err = run_main(capsys, "solve", tiger_file, "--timeout", "20", "--json",
+                              "--policy-out", policy)
+    assert code == 0, err
+    result = last_json(out)
+    assert set(result) == SOLVE_KEYS
+    assert (result["states"], result["actions"], result["observations"]) == (2, 3, 2)
+    assert result["lower"] <= result["upper"] + 1e-6
+    assert result["lower"] == pytest.approx(TIGER_VALUE, abs=TIGER_VALUE_TOL)
+    assert result["num_alpha"] == io.read_policy(str(policy)).num_vectors >= 1
+
+    # The greedy policy's simulated return must agree with its own bounds (the 100-step
+    # truncation costs at most gamma^100 * 20 ~ 0.12 here; 4 standard errors of noise).
+    code, out, err = run_main(capsys, "simulate", tiger_file, policy, "--episodes", "2000",
+                              "--json", "--seed", "3")
+    assert code == 0, err
+    sim = last_json(out)
+    assert set(sim) == SIMULATE_KEYS and sim["episodes"] == 2000
+    assert sim["ci_low"] < sim["mean"] < sim["ci_high"]
+    se = (sim["ci_high"] - sim["mean"]) / 1.96
+    assert result["lower"] - 0.12 - 4 * se < sim["mean"] < result["upper"] + 4 * se
+
+
+def test_simulate_hand_written_policy_closed_form(io, capsys, tiger_file, tmp_path):
+    policy = tmp_path / "listen.policy"
+    policy.write_text(ALWAYS_LISTEN_POLICY)
+    code, out, err = run_main(capsys, "simulate", tiger_file, policy, "--episodes", "10",
+                              "--horizon", "10", "--json")
+    assert code == 0, err
+    sim = last_json(out)
+    assert sim["mean"] == pytest.approx(-(1 - GAMMA ** 10) / (1 - GAMMA), abs=SUM_TOL)
+    assert sim["episodes"] == 10
+    code, out, _ = run_main(capsys, "simulate", tiger_file, policy, "--episodes", "10",
+                            "--horizon", "10", "--lookahead")
+    assert code == 0 and "mean return" in out            # human table without --json
+
+
+def test_simulate_mismatched_policy_is_one_line_error(io, capsys, tiger_file, tmp_path):
+    policy = tmp_path / "three.policy"
+    policy.write_text(ALWAYS_LISTEN_POLICY.replace('vectorLength="2"', 'vectorLength="3"')
+                      .replace("-20 -20 ", "-20 -20 -20 "))
+    code, _, err = run_main(capsys, "simulate", tiger_file, policy, "--json")
+    assert_one_line_error(code, err, "three.policy")
+
+
+def test_solve_example_tiger_from_package(solver, tmp_path):
+    done = subprocess.run([sys.executable, "-m", "avr.cli", "solve", "--example", "tiger",
+                           "--json", "--timeout", "20"], capture_output=True, text=True,
+                          timeout=300, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert set(result) == SOLVE_KEYS
+    assert result["lower"] == pytest.approx(TIGER_VALUE, abs=TIGER_VALUE_TOL)
+    assert result["upper"] == pytest.approx(TIGER_VALUE, abs=TIGER_VALUE_TOL)
+
+
+def test_convert_roundtrip(io, capsys, tiger_file, tmp_path):
+    from avr.pomdp.model import dense_transition, to_flat
+    pomdpx = tmp_path / "tiger.pomdpx"
+    back = tmp_path / "back.pomdp"
+    assert run_main(capsys, "convert", tiger_file, pomdpx)[0] == 0
+    assert run_main(capsys, "convert", pomdpx, back)[0] == 0
+    models = [to_flat(io.load_model(str(p))) for p in (tiger_file, pomdpx, back)]
+    for m in models[1:]:
+        np.testing.assert_allclose(dense_transition(m), dense_transition(models[0]), atol=1e-6)
+        np.testing.assert_allclose(m.observation, models[0].observation, atol=1e-6)
+        np.testing.assert_allclose(m.reward, models[0].reward, atol=1e-5)
+        assert m.discount == pytest.approx(models[0].discount)
+    code, _, err = run_main(capsys, "convert", tiger_file, tmp_path / "x.txt")
+    assert_one_line_error(code, err, "x.txt")

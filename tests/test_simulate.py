@@ -1,0 +1,198 @@
+"""Monte-Carlo rollouts vs closed forms and exact policy evaluation by enumeration (NumPy)."""
+import jax
+import numpy as np
+import pytest
+
+from avr.pomdp.model import AlphaVectors, as_momdp, make_momdp, make_pomdp
+from avr.pomdp.simulate import Z_95, _rollouts, episode_returns, simulate, summarise
+
+GAMMA = 0.95
+# float32 accumulation of 100 rewards of size <= 100 vs the float64 closed form.
+SUM_TOL = 1e-3
+# Monte-Carlo check: |mean - exact| within this many standard errors. With a fixed seed the test
+# is deterministic; a correct simulator fails it with probability ~6e-5 over seeds, a biased one
+# (wrong reward timing, wrong filter, wrong state sampling) by far more than 4 SE.
+MC_SIGMAS = 4.0
+
+
+def tiger():
+    """The tiger problem, built by hand (independent of the file parser)."""
+    t = np.zeros((3, 2, 2))
+    t[0] = np.eye(2)
+    t[1:] = 0.5
+    o = np.zeros((3, 2, 2))
+    o[0] = [[0.85, 0.15], [0.15, 0.85]]
+    o[1:] = 0.5
+    r = np.array([[-1.0, -1.0], [-100.0, 10.0], [10.0, -100.0]])
+    return make_pomdp(t, o, r, GAMMA, np.array([0.5, 0.5]))
+
+
+def tiger_threshold_policy():
+    """Listen until the belief is > 100/110 on one side, then open the other door."""
+    return AlphaVectors(values=np.array([[0.0, 0.0], [-100.0, 10.0], [10.0, -100.0]], np.float32),
+                        action=np.array([0, 1, 2], np.int32), x=np.zeros(3, np.int32))
+
+
+def tiny_momdp():
+    rng = np.random.default_rng(11)
+    a, x, y, o, k = 2, 2, 2, 2, 2
+    next_x = rng.integers(0, x, (a, x, y, k))
+    next_y = rng.integers(0, y, (a, x, y, k))
+    prob = rng.random((a, x, y, k)) + 0.2
+    prob /= prob.sum(-1, keepdims=True)
+    obs = rng.random((a, x, y, o)) + 0.1
+    obs /= obs.sum(-1, keepdims=True)
+    reward = rng.normal(size=(a, x, y)) * 3
+    alphas = AlphaVectors(values=(rng.normal(size=(5, y)) * 5).astype(np.float32),
+                          action=np.array([0, 1, 0, 1, 1], np.int32),
+                          x=np.array([0, 0, 1, 1, 0], np.int32))
+    model = make_momdp(next_x, next_y, prob, obs, reward, np.array([0.3, 0.7]),
+                       np.array([[0.6, 0.4], [0.2, 0.8]]), 0.9)
+    return model, alphas
+
+
+# ---- NumPy reference: policy functions and exact evaluation over the true state -------------
+
+def np_greedy(model, alphas):
+    def act(x, belief):
+        owned = np.flatnonzero(np.asarray(alphas.x) == x)
+        scores = np.asarray(alphas.values, np.float64)[owned] @ belief
+        return int(np.asarray(alphas.action)[owned[np.argmax(scores)]])
+    return act
+
+
+def np_filter(model, x, belief, a, x2, o):
+    num_y, k = model.next_prob.shape[2:]
+    pred = np.zeros(num_y)
+    for y in range(num_y):
+        for s in range(k):
+            if model.next_x[a, x, y, s] == x2:
+                pred[model.next_y[a, x, y, s]] += belief[y] * model.next_prob[a, x, y, s]
+    joint = pred * model.observation[a, x2, :, o]
+    return joint / joint.sum()
+
+
+def np_lookahead(model, alphas):
+    greedy_value = lambda x, b: max(float(np.asarray(alphas.values[n], np.float64) @ b)
+                                    for n in range(len(alphas.x)) if alphas.x[n] == x)
+
+    def act(x, belief):
+        num_a, num_x, num_y, k = model.next_prob.shape
+        q = np.zeros(num_a)
+        for a in range(num_a):
+            q[a] = belief @ model.reward[a, x]
+            for x2 in range(num_x):
+                for o in range(model.num_observations):
+                    p = sum(belief[y] * model.next_prob[a, x, y, s] * model.observation[a, x2, model.next_y[a, x, y, s], o]
+                            for y in range(num_y) for s in range(k) if model.next_x[a, x, y, s] == x2)
+                    if p > 0:
+                        q[a] += model.discount * p * greedy_value(x2, np_filter(model, x, belief, a, x2, o))
+        return int(np.argmax(q))
+    return act
+
+
+def exact_return(model, act, horizon):
+    """E[sum_t gamma^t R(x_t, y_t, a_t)] by enumerating true successors and observations."""
+    m = as_momdp(model)
+    k = m.next_prob.shape[3]
+
+    def go(x, y, belief, t):
+        if t == horizon:
+            return 0.0
+        a = act(x, belief)
+        total = float(m.reward[a, x, y])
+        for s in range(k):
+            p = float(m.next_prob[a, x, y, s])
+            if p == 0:
+                continue
+            x2, y2 = int(m.next_x[a, x, y, s]), int(m.next_y[a, x, y, s])
+            for o in range(m.num_observations):
+                q = float(m.observation[a, x2, y2, o])
+                if q > 0:
+                    total += m.discount * p * q * go(x2, y2, np_filter(m, x, belief, a, x2, o), t + 1)
+        return total
+
+    return sum(float(m.initial_x[x] * m.initial_y[x, y]) * go(x, y, np.asarray(m.initial_y[x], np.float64), 0)
+               for x in range(m.num_x) for y in range(m.num_y) if m.initial_x[x] * m.initial_y[x, y] > 0)
+
+
+# ---- tests ----------------------------------------------------------------------------------
+
+def test_always_listen_tiger_matches_closed_form():
+    listen = AlphaVectors(values=np.full((1, 2), -1 / (1 - GAMMA), np.float32),
+                          action=np.zeros(1, np.int32), x=np.zeros(1, np.int32))
+    horizon = 100
+    result = simulate(tiger(), listen, jax.random.PRNGKey(0), episodes=64, horizon=horizon)
+    exact = -(1 - GAMMA ** horizon) / (1 - GAMMA)
+    assert result["mean"] == pytest.approx(exact, abs=SUM_TOL)
+    assert result["std"] == pytest.approx(0.0, abs=SUM_TOL)
+    assert result["episodes"] == 64
+
+
+@pytest.mark.parametrize("lookahead", [False, True])
+def test_tiger_threshold_policy_matches_exact_evaluation(lookahead):
+    model, alphas = tiger(), tiger_threshold_policy()
+    horizon = 7
+    act = np_lookahead(as_momdp(model), alphas) if lookahead else np_greedy(as_momdp(model), alphas)
+    exact = exact_return(model, act, horizon)
+    result = simulate(model, alphas, jax.random.PRNGKey(1), episodes=20000, horizon=horizon,
+                      lookahead=lookahead)
+    se = result["std"] / np.sqrt(result["episodes"])
+    assert result["std"] > 1.0                      # the policy is genuinely stochastic
+    assert abs(result["mean"] - exact) < MC_SIGMAS * se, (result, exact)
+
+
+@pytest.mark.parametrize("lookahead", [False, True])
+def test_tiny_momdp_matches_exact_evaluation(lookahead):
+    model, alphas = tiny_momdp()
+    horizon = 6
+    act = np_lookahead(model, alphas) if lookahead else np_greedy(model, alphas)
+    exact = exact_return(model, act, horizon)
+    result = simulate(model, alphas, jax.random.PRNGKey(2), episodes=20000, horizon=horizon,
+                      lookahead=lookahead)
+    se = result["std"] / np.sqrt(result["episodes"])
+    assert se > 0
+    assert abs(result["mean"] - exact) < MC_SIGMAS * se, (result, exact)
+
+
+def test_keys_are_consumed_and_runs_are_reproducible():
+    model, alphas = tiger(), tiger_threshold_policy()
+    r1 = episode_returns(model, alphas, jax.random.PRNGKey(3), episodes=200, horizon=20)
+    r2 = episode_returns(model, alphas, jax.random.PRNGKey(3), episodes=200, horizon=20)
+    r3 = episode_returns(model, alphas, jax.random.PRNGKey(4), episodes=200, horizon=20)
+    np.testing.assert_array_equal(r1, r2)
+    assert not np.array_equal(r1, r3)
+    assert len(np.unique(r1)) > 5                    # episodes are not copies of one another
+
+
+def test_second_call_does_not_recompile():
+    model, alphas = tiger(), tiger_threshold_policy()
+    episode_returns(model, alphas, jax.random.PRNGKey(5), episodes=50, horizon=10)
+    before = _rollouts._cache_size()
+    episode_returns(model, alphas, jax.random.PRNGKey(6), episodes=50, horizon=10)
+    assert _rollouts._cache_size() == before
+
+
+def test_summary_interval():
+    returns = np.array([1.0, 2.0, 3.0, 4.0])
+    s = summarise(returns)
+    half = Z_95 * np.std(returns, ddof=1) / 2.0
+    assert s["mean"] == 2.5 and s["ci_low"] == pytest.approx(2.5 - half)
+    assert s["ci_high"] == pytest.approx(2.5 + half) and s["episodes"] == 4
+
+
+def test_policy_of_wrong_length_is_rejected():
+    bad = AlphaVectors(values=np.zeros((1, 3), np.float32), action=np.zeros(1, np.int32),
+                       x=np.zeros(1, np.int32))
+    with pytest.raises(ValueError, match="length 3 but the model has 2"):
+        simulate(tiger(), bad, jax.random.PRNGKey(0), episodes=2, horizon=2)
+
+
+def test_chunked_rollouts_equal_one_batch():
+    from avr.pomdp.policy import prepare_policy
+    model, alphas = tiny_momdp()
+    momdp, policy = as_momdp(model), prepare_policy(model, alphas)
+    key = jax.random.PRNGKey(7)
+    whole = _rollouts(momdp, policy, key, episodes=30, horizon=8, lookahead=True, batch_size=30)
+    chunks = _rollouts(momdp, policy, key, episodes=30, horizon=8, lookahead=True, batch_size=7)
+    np.testing.assert_allclose(np.asarray(chunks), np.asarray(whole), rtol=1e-6, atol=1e-6)
