@@ -60,12 +60,30 @@ def _existing_file(path) -> Path:
     return path
 
 
+MODEL_SUFFIXES = (".pomdp", ".pomdpx")
+
+
+def _check_suffix(path: Path) -> None:
+    if path.suffix.lower() not in MODEL_SUFFIXES:
+        raise CliError(f"{path}: unknown model format {path.suffix or '(no extension)'!r}; "
+                       f"use .pomdp or .pomdpx")
+
+
 def _load_model(path: Path):
+    """Read a model; any error of reading or validating it is the file's fault (one line)."""
     from avr.pomdp.io import load_model
-    from avr.pomdp.model import ModelError
+    _check_suffix(path)
     try:
         return load_model(str(path))
-    except ModelError as err:
+    except ValueError as err:       # ParseError and ModelError are ValueErrors
+        raise CliError(_with_source(str(err), path)) from None
+
+
+def _read_policy(path: Path):
+    from avr.pomdp.io import read_policy
+    try:
+        return read_policy(str(path))
+    except ValueError as err:
         raise CliError(_with_source(str(err), path)) from None
 
 
@@ -209,8 +227,7 @@ def cmd_simulate(args) -> int:
             raise CliError("simulate: give FILE POLICY (or --example NAME POLICY)")
         model_path, policy_path = _existing_file(paths[0]), _existing_file(paths[1])
     model = _load_model(model_path)
-    from avr.pomdp.io import read_policy
-    alphas = read_policy(str(policy_path))
+    alphas = _read_policy(policy_path)
     started = time.monotonic()
     result = _simulate(model, alphas, policy_path, args.episodes, args.horizon, args.seed,
                        args.lookahead)
@@ -235,19 +252,10 @@ def cmd_simulate(args) -> int:
 def cmd_convert(args) -> int:
     source = _existing_file(args.input)
     target = Path(args.output)
-    for p in (source, target):
-        if p.suffix.lower() not in (".pomdp", ".pomdpx"):
-            raise CliError(f"{p}: unknown format {p.suffix or '(no extension)'!r}; "
-                           f"use .pomdp or .pomdpx")
-    from avr.pomdp import io
-    from avr.pomdp.model import ModelError
-    try:
-        if hasattr(io, "convert"):
-            io.convert(str(source), str(target))
-        else:
-            io.save_model(io.load_model(str(source)), str(target))
-    except ModelError as err:
-        raise CliError(_with_source(str(err), source)) from None
+    _check_suffix(target)
+    model = _load_model(source)
+    from avr.pomdp.io import save_model
+    save_model(model, str(target))
     print(f"avr: wrote {target}", file=sys.stderr)
     return 0
 

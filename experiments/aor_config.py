@@ -23,20 +23,26 @@ class PerceptionConfig:
     width: int = 160                 # depth image resolution (D415 scaled down)
     height: int = 120
     noise: bool = True               # D415-like depth noise and dropout
-    tree_branching: int = 16         # vocabulary tree (Atanasov: k = 16, L = 5)
-    tree_levels: int = 5
-    train_views: int = 24            # training views per hypothesis for the VP-tree
-    keypoint_radius: float = 0.02    # m, uniform-sampling keypoints (Atanasov's settings)
+    tree_branching: int = 8          # vocabulary tree (Atanasov used k = 16, L = 5 on more views)
+    tree_levels: int = 4
+    # VP-tree training views per class (yaw 0): azimuth step x these elevations, radius as below.
+    train_azimuth_step_deg: float = 30.0
+    train_elevations_deg: tuple = (15.0, 35.0, 55.0, 75.0)
+    keypoint_leaf: float = 0.02      # m, uniform-sampling keypoints (Atanasov's settings)
     normal_radius: float = 0.04
     fpfh_radius: float = 0.063
+    segment_gate: float = 0.08       # m: a segment belongs to an object within this of its centre
 
 
 @dataclass(frozen=True)
 class ViewpointConfig:
-    count: int = 24                  # viewpoints on the hemisphere V(rho)
+    # Planning viewpoints V(rho): rings of this azimuth step (a multiple of the 30-degree yaw
+    # step) at these elevations, on the hemisphere of radius rho about each object.
+    azimuth_step_deg: float = 30.0
+    elevations_deg: tuple = (20.0, 45.0, 70.0)
     radius: float = 0.6              # rho (m), as the paper
-    min_elevation_deg: float = 15.0
-    max_elevation_deg: float = 75.0
+    look_height: float = 0.08        # m: the hemisphere's centre (and every optical axis's aim)
+                                     # is this far above the object's base
 
 
 @dataclass(frozen=True)
@@ -99,7 +105,6 @@ class EvalConfig:
     target_yaw_deg: float = 60.0
     # Other objects in the scene, [class, x, y, yaw_deg]; all are recognised, object by object.
     distractors: tuple = ()
-    segment_gate: float = 0.08       # m: a segment belongs to an object within this of its centre
 
 
 @dataclass(frozen=True)
@@ -213,11 +218,22 @@ def validate(cfg: Config, source: str) -> None:
         if len(d) != 4 or d[0] not in classes:
             raise ConfigError(f"{source}: 'eval.distractors[{i}]' must be [class in 'classes', x, y, "
                               f"yaw_deg], got {d!r}")
-    positive = {"viewpoints.count": cfg.viewpoints.count, "training.scans": cfg.training.scans,
+    step = cfg.viewpoints.azimuth_step_deg
+    if step <= 0 or abs(step / 30.0 - round(step / 30.0)) > 1e-9 or 360.0 % step > 1e-9:
+        raise ConfigError(f"{source}: 'viewpoints.azimuth_step_deg' must be a multiple of 30 that "
+                          f"divides 360 (the yaw grid, see avr/aor/recognition.py), got {step}")
+    tstep = cfg.perception.train_azimuth_step_deg
+    if tstep <= 0 or 360.0 % tstep > 1e-9:
+        raise ConfigError(f"{source}: 'perception.train_azimuth_step_deg' must divide 360, got {tstep}")
+    for key, els in (("viewpoints.elevations_deg", cfg.viewpoints.elevations_deg),
+                     ("perception.train_elevations_deg", cfg.perception.train_elevations_deg)):
+        if not els or not all(isinstance(e, (int, float)) and 0 < e < 90 for e in els):
+            raise ConfigError(f"{source}: '{key}' must be a non-empty list of angles in (0, 90)")
+    positive = {"training.scans": cfg.training.scans,
                 "eval.runs": cfg.eval.runs, "eval.test_scans": cfg.eval.test_scans,
                 "eval.horizon": cfg.eval.horizon, "obs.yaw_bins": cfg.obs.yaw_bins,
                 "solver.timeout": cfg.solver.timeout, "viewpoints.radius": cfg.viewpoints.radius,
-                "obs.laplace": cfg.obs.laplace, "perception.train_views": cfg.perception.train_views}
+                "obs.laplace": cfg.obs.laplace}
     for key, value in positive.items():
         if not value > 0:
             raise ConfigError(f"{source}: '{key}' must be > 0, got {value!r}")

@@ -1,4 +1,5 @@
 """Paper 2's planning half: cost terms, observation model, greedy IG, the MOMDP planner, episodes."""
+import functools
 import itertools
 
 import numpy as np
@@ -143,6 +144,8 @@ TINY_OBS = np.array([[[0.5, 0.5], [0.5, 0.5]],
 TINY_MOVE = np.full((3, 3), 0.1)
 TINY_DECISION = np.array([[0.0, 2.0], [2.0, 0.0]])
 TINY_DISCOUNT = 0.99
+# Solver time per tiny model: enough to close the gap on this 2-hypothesis instance.
+TINY_SOLVE_S = 6.0
 # The solver's policy must match a depth-limited expectimax; 6 steps is beyond any optimal
 # episode here (each scan costs >= 0.1 and the error to remove is at most 1).
 EXPECTIMAX_DEPTH = 6
@@ -166,10 +169,16 @@ def _expectimax(obs, move, view, decision, discount, x, b, depth):
 
 
 def _tiny_policy(view_cost):
+    return _tiny_policy_cached(tuple(float(c) for c in view_cost))
+
+
+@functools.lru_cache(maxsize=None)   # one solve per view-cost vector across tests
+def _tiny_policy_cached(view_cost):
     from avr.aor import planner
+    view_cost = np.array(view_cost)
     model = task.build_momdp(TINY_OBS, TINY_MOVE, view_cost, TINY_DECISION, TINY_DISCOUNT,
                              initial_x=[1.0, 0.0, 0.0])
-    result = planner.solve_policy(model, timeout=20.0, precision=1e-4)
+    result = planner.solve_policy(model, timeout=TINY_SOLVE_S, precision=1e-4)
     return model, result, planner.make_alpha_policy(result.alphas, TINY_OBS, TINY_MOVE, view_cost,
                                                     TINY_DECISION, TINY_DISCOUNT)
 

@@ -114,3 +114,73 @@ def laplace_confusion(counts, alpha: float) -> np.ndarray:
         raise ValueError(f"obs.laplace must be > 0 (a zero count would make an observation "
                          f"impossible and the belief collapse), got {alpha}")
     return (counts + alpha) / (counts.sum(-1, keepdims=True) + alpha * counts.shape[-1])
+
+
+# ---------------------------------------------------------------------------------------------
+# Simulated scans (perception in the loop) and the assembled model.
+
+def simulate_relative_scans(vp_tree, doc_labels, doc_azimuth, class_ids, grid, settings,
+                            scans: int, seed: int, progress=None) -> dict:
+    """Scans of every class at yaw 0 from every viewpoint of `grid` (12 relative azimuths x
+    elevations), `scans` noisy ones each, through the recogniser.
+
+    Returns top_class [C, Vr, N] int (-1 missed), top_yaw [C, Vr, N] rad (the yaw estimate),
+    centroid [C, Vr, N, 3] (NaN when missed). See avr.aor.recognition for the equivariance that
+    turns these into Pr(o | v, h) for every yaw.
+    """
+    from avr.aor import recognition
+    poses = grid.poses()
+    c_n, v_n = len(class_ids), grid.num
+    top_class = np.full((c_n, v_n, scans), -1, np.int64)
+    top_yaw = np.zeros((c_n, v_n, scans))
+    centroid = np.full((c_n, v_n, scans, 3), np.nan)
+    for ci, c in enumerate(class_ids):
+        scene = recognition.single_object_scene(c)
+        for k, pose in enumerate(poses):
+            for n in range(scans):
+                rng = np.random.default_rng([seed, 2, int(c), k, n])
+                ob = recognition.observe(scene, pose, (0.0, 0.0, 0.0), settings, rng)
+                top_class[ci, k, n], top_yaw[ci, k, n] = recognition.classify(
+                    vp_tree, doc_labels, doc_azimuth, ob, grid.azimuth[k])
+                centroid[ci, k, n] = ob.centroid
+                if progress is not None:
+                    progress()
+    return dict(top_class=top_class, top_yaw=top_yaw, centroid=centroid)
+
+
+def rotate_z(vectors, yaw) -> np.ndarray:
+    """Rotate [..., 3] vectors by yaw [...] about z."""
+    v = np.asarray(vectors, np.float64)
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1], v[..., 2]], -1)
+
+
+def assemble(scans: dict, class_pos, hyps: HypothesisSet, layout: ObservationLayout,
+             view_azimuth_idx, view_elevation_idx, num_rel_azimuths: int, laplace: float) -> dict:
+    """Pr(o | v, h) [V, H, O], counts [V, H, O] and centroid offsets [V, H, 3] for planning
+    viewpoints given by their azimuth index on the 30-degree grid [V] and elevation index [V].
+
+    Hypothesis h = (c, r) at azimuth a uses the yaw-0 scans of c from relative azimuth a - r, with
+    yaw estimates shifted by r and centroids rotated by r (the scene rotated about the object).
+    class_pos maps a catalogue class index to its row in `scans`.
+    """
+    step = 2 * np.pi / num_rel_azimuths
+    r_idx = np.round(hyps.hyp_yaw / step).astype(np.int64)                          # [H]
+    if not np.allclose(r_idx * step, hyps.hyp_yaw, atol=1e-6):
+        raise ValueError("hypothesis yaws must lie on the relative-azimuth grid")
+    rel = (np.asarray(view_azimuth_idx)[:, None] - r_idx[None, :]) % num_rel_azimuths  # [V, H]
+    rel_view = np.asarray(view_elevation_idx)[:, None] * num_rel_azimuths + rel        # [V, H]
+    rows = np.array([class_pos[int(c)] for c in hyps.hyp_class])                       # [H]
+    top_class = scans["top_class"][rows[None, :], rel_view]                          # [V, H, N]
+    top_yaw = scans["top_yaw"][rows[None, :], rel_view] + hyps.hyp_yaw[None, :, None]
+    ids = observation_id(layout, top_class, top_yaw)                                  # [V, H, N]
+    v, h, n = ids.shape
+    counts = count_observations(ids, np.arange(h), h, layout.num_observations)
+    cent = scans["centroid"][rows[None, :], rel_view]                                # [V, H, N, 3]
+    seen = np.isfinite(cent[..., 0])
+    mean = np.where(seen.any(-1)[..., None],
+                    np.nansum(np.where(seen[..., None], cent, 0.0), -2)
+                    / np.maximum(seen.sum(-1), 1)[..., None], 0.0)                   # [V, H, 3]
+    offset = rotate_z(mean, hyps.hyp_yaw[None, :])
+    return dict(obs_prob=laplace_confusion(counts, laplace), counts=counts, offset=offset,
+                obs_ids=ids)

@@ -41,8 +41,8 @@ DEFAULT_DEPTH = 64
 KAPPA = 0.5
 KAPPA_SPREAD = 0.2
 # A backup is stored only if it moves the bound at its point by more than this times the value
-# scale (R_max - R_min) / (1 - discount): f32 values carry ~7 significant digits.
-IMPROVE_RTOL = 1e-7
+# scale (R_max - R_min) / (1 - discount) (a few f32 ulps of the largest values).
+IMPROVE_RTOL = 1e-8
 # Initial capacities (grown by doubling) and the fill ratio that triggers pruning / growth.
 INIT_VECTORS = 256
 INIT_POINTS = 256
@@ -256,29 +256,42 @@ def _backup_batch(pm: Prepared, st: Bounds, x, beliefs, valid, tol, single_x):
 @partial(jax.jit, static_argnames=("trials", "depth", "single_x"), donate_argnames=("st",))
 def _round(pm: Prepared, st: Bounds, key: Array, root_p: Array, eps: Array, tol: Array,
            *, trials: int, depth: int, single_x: bool):
+    """B forward trials, then backups along their paths deepest first.
+
+    One while_loop runs both phases so that the backup kernel is traced (and compiled) once:
+    steps 0..t_end-1 walk forward, the following t_end steps back up path[t_end-1 .. 0].
+    """
     a_n, x_n, y_n, k_n, o_n, j_n = pm.shape
     gamma = pm.discount
     key, k_root, k_eps = jax.random.split(key, 3)
     x0 = jax.random.categorical(k_root, jnp.log(root_p), shape=(trials,)).astype(jnp.int32)
     b0 = pm.initial_y[x0]
     eps_t = eps * jax.random.uniform(k_eps, (trials,), minval=KAPPA_SPREAD, maxval=1.0)
+    rows = jnp.arange(trials)
 
-    path_x = jnp.zeros((depth, trials), jnp.int32)
-    path_b = jnp.zeros((depth, trials, y_n), b0.dtype)
-    path_v = jnp.zeros((depth, trials), bool)
+    def cond(c):
+        return c["phase"] < 2
 
-    def fwd_cond(c):
-        t, _, _, active, *_ = c
-        return (t < depth) & jnp.any(active)
+    def body(c):
+        fwd = c["phase"] == 0
+        t = jnp.where(fwd, c["t"], c["t"] - 1)
+        t_safe = jnp.clip(t, 0, depth - 1)
+        xin = jnp.where(fwd, c["x"], c["px"][t_safe])
+        bin_ = jnp.where(fwd, c["b"], c["pb"][t_safe])
+        vin = jnp.where(fwd, c["active"], c["pv"][t_safe])
+        st = c["st"]
+        out = jax.vmap(lambda xx, bb: _backup_point(pm, st, xx, bb, single_x))(xin, bin_)
 
-    def fwd_body(c):
-        t, x, b, active, px, pb, pv, key = c
-        key, k_a, k_o = jax.random.split(key, 3)
-        out = jax.vmap(lambda xx, bb: _backup_point(pm, st, xx, bb, single_x))(x, b)
-        px, pb, pv = px.at[t].set(x), pb.at[t].set(b), pv.at[t].set(active)
-        thresh = eps_t * gamma ** (-t.astype(b.dtype))                      # [B]
+        # Backward phase: store the improved bounds (nothing is stored on the way down).
+        ok = _dedupe(xin, bin_, vin & ~fwd)
+        st = _insert_vectors(st, out["new_vec"], bin_, out["new_act"], xin,
+                             ok & (out["new_low"] > out["lb_here"] + tol))
+        st = _insert_points(st, bin_, out["new_up"], xin, ok & (out["new_up"] < out["ub_here"] - tol))
+
+        # Forward phase: record the node and choose the successor.
+        key, k_a, k_o = jax.random.split(c["key"], 3)
+        thresh = eps_t * gamma ** (-t_safe.astype(bin_.dtype))               # [B]
         gap = out["ub_here"] - out["lb_here"]
-        # Action by upper bound (random tie-break), successor by weighted excess gap.
         q_up = out["q_up"] + 1e-6 * tol * jax.random.uniform(k_a, out["q_up"].shape)
         act = jnp.argmax(q_up, axis=-1)                                     # [B]
         sel = lambda arr: jnp.take_along_axis(arr, act[:, None, None, None], axis=2)[:, :, 0]
@@ -288,23 +301,29 @@ def _round(pm: Prepared, st: Bounds, key: Array, root_p: Array, eps: Array, tol:
         has = jnp.any(excess > 0, axis=-1)
         pick = jax.random.categorical(k_o, jnp.log(jnp.where(has[:, None], excess, 1.0)), axis=-1)
         j_pick, o_pick = pick // o_n, pick % o_n
-        tau = out["tau"]                                                    # [B, J, A, O, Y]
-        nb = tau[jnp.arange(trials), j_pick, act, o_pick]                   # [B, Y]
+        nb = out["tau"][rows, j_pick, act, o_pick]                          # [B, Y]
         nb = nb / jnp.maximum(nb.sum(-1, keepdims=True), 1e-30)
-        nx = pm.succ[x, j_pick]
-        active = active & (gap > thresh) & has
-        return t + 1, nx, nb, active, px, pb, pv, key
+        nx = pm.succ[xin, j_pick]
+        active = c["active"] & (gap > thresh) & has
+        px = jnp.where(fwd, c["px"].at[t_safe].set(xin), c["px"])
+        pb = jnp.where(fwd, c["pb"].at[t_safe].set(bin_), c["pb"])
+        pv = jnp.where(fwd, c["pv"].at[t_safe].set(c["active"]), c["pv"])
+        t_new = jnp.where(fwd, t + 1, t)
+        # Switch to the backward phase when every trial has stopped or the depth limit is hit;
+        # finish when the backward phase has backed up depth 0.
+        go_back = fwd & ((t_new >= depth) | ~jnp.any(active))
+        phase = jnp.where(go_back, 1, jnp.where(~fwd & (t <= 0), 2, c["phase"]))
+        t_end = jnp.where(go_back, t_new, c["t_end"])
+        return dict(phase=phase, t=t_new, t_end=t_end, x=jnp.where(fwd, nx, c["x"]),
+                    b=jnp.where(fwd, nb, c["b"]), active=jnp.where(fwd, active, c["active"]),
+                    px=px, pb=pb, pv=pv, key=key, st=st)
 
-    init = (jnp.asarray(0), x0, b0, jnp.ones(trials, bool), path_x, path_b, path_v, key)
-    t_end, _, _, _, path_x, path_b, path_v, _ = jax.lax.while_loop(fwd_cond, fwd_body, init)
-
-    def bwd_body(i, st):
-        t = t_end - 1 - i
-        st, _ = _backup_batch(pm, st, path_x[t], path_b[t], path_v[t], tol, single_x)
-        return st
-
-    st = jax.lax.fori_loop(0, t_end, bwd_body, st)
-    return st, t_end
+    init = dict(phase=jnp.asarray(0), t=jnp.asarray(0), t_end=jnp.asarray(0), x=x0, b=b0,
+                active=jnp.ones(trials, bool), px=jnp.zeros((depth, trials), jnp.int32),
+                pb=jnp.zeros((depth, trials, y_n), b0.dtype), pv=jnp.zeros((depth, trials), bool),
+                key=key, st=st)
+    c = jax.lax.while_loop(cond, body, init)
+    return c["st"], c["t_end"]
 
 
 @partial(jax.jit, static_argnames=("single_x",))
@@ -542,8 +561,8 @@ def solve(model, *, timeout: float = 60.0, precision: float = 1e-3,
     vec = _initial_vectors(pm, blind, initial_y)
     pts = (np.zeros((0, y_n), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int32))
     per_round = trials * depth
-    n_cap = _pow2(max(INIT_VECTORS, 2 * len(vec[2]) + per_round))
-    m_cap = _pow2(max(INIT_POINTS, per_round))
+    n_cap = _pow2(max(INIT_VECTORS, 2 * len(vec[2]) + 4 * per_round))
+    m_cap = _pow2(max(INIT_POINTS, 4 * per_round))
     c_cap = _pow2(max(INIT_OWNER, 2 * np.bincount(vec[3], minlength=x_n).max()))
     p_cap = INIT_OWNER
     if single_x:

@@ -46,7 +46,7 @@ class ClassifierConfig:
     learning_rate: float = 2e-3
     weight_decay: float = 1e-4
     augment_shift: int = 3      # random translation (pixels) and brightness jitter in training
-    augment_brightness: float = 0.15
+    augment_brightness: float = 0.25
 
 
 class VGG(nn.Module):

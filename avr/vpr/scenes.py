@@ -13,8 +13,9 @@ fog, precipitation, sensor noise, and a small viewpoint jitter (lateral, vertica
 on a route is unique: every feature is a draw from the same random process on every route, so
 single views are ambiguous and a place is recognised only by the combination of its profiles.
 
-`difficulty` (one knob, >= 0) scales every nuisance factor (jitter, weather, noise, per-frame
-illumination changes) and the size of the seasonal shift. It was calibrated once so that
+`difficulty` (one knob, >= 0) scales the seasonal shift (each season's parameters are blended
+from the reference season by min(1, difficulty)) and the per-frame nuisance (viewpoint jitter,
+random illumination changes). It was calibrated once so that
 single-view test accuracy lands in the task's 60-90 % band (docs/vpr.md), not to favour a method.
 
 All randomness is seeded: `render_workspace(cfg, workspace, season, seed)` is deterministic.
@@ -85,6 +86,28 @@ class SceneConfig:
     supersample: int = 2         # render at this factor, then area-downsample (anti-aliasing)
     view_span: float = 10.0      # path units seen across the image by the parallax-1 layer
     difficulty: float = 1.0      # nuisance / domain-shift knob (see module doc)
+
+
+REFERENCE_SEASON = "late_spring"
+
+
+def shifted_season(name: str, difficulty: float) -> Season:
+    """Season `name` with its shift from the reference season scaled by min(1, difficulty).
+
+    difficulty 0: every season looks like the reference; 1 (and above): the full seasonal change.
+    """
+    ref, target = SEASONS[REFERENCE_SEASON], SEASONS[name]
+    w = float(np.clip(difficulty, 0.0, 1.0))
+    vals = {}
+    for f in Season.__dataclass_fields__:
+        a, b = getattr(ref, f), getattr(target, f)
+        if f == "name":
+            vals[f] = b
+        elif isinstance(a, tuple):
+            vals[f] = tuple(float(x + w * (y - x)) for x, y in zip(a, b))
+        else:
+            vals[f] = float(a + w * (b - a))
+    return Season(**vals)
 
 
 def _smooth_noise(rng, n: int, scale: float) -> np.ndarray:
@@ -195,8 +218,7 @@ def render_frames(cfg: SceneConfig, geo: Geometry, season: Season, positions: np
     top = base - height * size
     canopy = (rows >= top) & (rows < base)
     tex = _tex(geo.texture, rows, v, 30.0)
-    # The seasonal change of foliage density is scaled by the difficulty knob.
-    density = 1.0 - min(1.0, d) * (1.0 - season.foliage_density)
+    density = season.foliage_density
     leaves = canopy & (tex < density + 0.15 * (1 - density))
     shade = (0.75 + 0.5 * tex)[..., None]
     species = _sample(geo.species, geo.origin, v)[..., None]
@@ -217,7 +239,7 @@ def render_frames(cfg: SceneConfig, geo: Geometry, season: Season, positions: np
     on_path = rows >= path_top
     ptex = _tex(geo.texture, rows + 3, v1, 25.0)[..., None]
     img = np.where(on_path[..., None], _col(season.path) * (0.85 + 0.3 * ptex), img)
-    snow_amount = min(1.0, d) * season.snow
+    snow_amount = season.snow
     if snow_amount > 0:
         stex = _tex(geo.snow_texture, rows, v1, 8.0)
         snowy = ground & ~on_path & (stex > 1.0 - snow_amount)
@@ -239,13 +261,13 @@ def render_frames(cfg: SceneConfig, geo: Geometry, season: Season, positions: np
     img = np.clip(img * gain.reshape(b, 1, 1, 1) * _col(season.tint), 0, 1) ** gamma.reshape(
         b, 1, 1, 1)
     # Weather: fog / haze blend, precipitation, sensor noise.
-    fog = rng.uniform(0, season.fog * min(1.5, d), b).reshape(b, 1, 1, 1)
+    fog = rng.uniform(0, season.fog, b).reshape(b, 1, 1, 1)
     img = (1 - fog) * img + fog * _col([0.78, 0.79, 0.80])
-    n_flakes = rng.poisson(season.precipitation * d * size * size / 1000.0 * b)
+    n_flakes = rng.poisson(season.precipitation * size * size / 1000.0 * b)
     if n_flakes:
         img[rng.integers(0, b, n_flakes), rng.integers(0, size, n_flakes),
             rng.integers(0, size, n_flakes)] = 0.95
-    img = np.clip(img + rng.normal(0, season.noise * d, img.shape), 0, 1).astype(np.float32)
+    img = np.clip(img + rng.normal(0, season.noise, img.shape), 0, 1).astype(np.float32)
     if cfg.supersample > 1:
         img = np.stack([cv2.resize(im, (cfg.image_size, cfg.image_size),
                                    interpolation=cv2.INTER_AREA) for im in img])
@@ -258,13 +280,14 @@ def render_workspace(cfg: SceneConfig, workspace: int, season: str, seed: int = 
     if season not in SEASONS:
         raise KeyError(f"unknown season {season!r}; known: {sorted(SEASONS)}")
     geo = make_geometry(cfg, seed=1000 * seed + workspace)
+    look = shifted_season(season, cfg.difficulty)
     rng = np.random.default_rng([seed, workspace, sorted(SEASONS).index(season), 99])
     k, length = cfg.num_routes, cfg.route_length
     out = np.empty((k, length, cfg.image_size, cfg.image_size, 3), np.uint8)
     for c in range(k):
         for f0 in range(0, length, RENDER_BATCH):
             f = np.arange(f0, min(f0 + RENDER_BATCH, length))
-            out[c, f] = render_frames(cfg, geo, SEASONS[season], c * length + f, rng)
+            out[c, f] = render_frames(cfg, geo, look, c * length + f, rng)
         if progress is not None:
             progress(length)
     return out

@@ -1,0 +1,48 @@
+"""File formats: Cassandra `.pomdp`, APPL `.pomdpx`, SARSOP `.policy` (see docs/formats.md).
+
+    load_model(path)           .pomdp -> POMDP; .pomdpx -> MOMDP if a state variable is fully
+                               observed, else POMDP
+    save_model(model, path)    by extension (.pomdp writes a MOMDP flat via to_flat)
+    convert(in_path, out_path) load_model + save_model
+    read_policy / write_policy SARSOP alpha-vector policies <-> AlphaVectors
+    ParseError                 ValueError whose str is one line "FILE:LINE: message"
+"""
+from __future__ import annotations
+
+import os
+
+from avr.pomdp.io.cassandra import read_pomdp, write_pomdp
+from avr.pomdp.io.errors import ParseError
+from avr.pomdp.io.policy_xml import read_policy, write_policy
+from avr.pomdp.io.pomdpx import read_pomdpx, write_pomdpx
+
+__all__ = ["ParseError", "convert", "load_model", "read_policy", "read_pomdp", "read_pomdpx",
+           "save_model", "write_policy", "write_pomdp", "write_pomdpx"]
+
+
+def _kind(path) -> str:
+    ext = os.path.splitext(os.fspath(path))[1].lower()
+    if ext not in (".pomdp", ".pomdpx"):
+        raise ValueError(f"{os.fspath(path)}: unknown model extension {ext!r} "
+                         "(expected .pomdp or .pomdpx)")
+    return ext
+
+
+def load_model(path):
+    """Read a .pomdp (-> POMDP) or .pomdpx (-> MOMDP/POMDP) file. Raises ParseError."""
+    return read_pomdp(path) if _kind(path) == ".pomdp" else read_pomdpx(path)
+
+
+def save_model(model, path) -> None:
+    """Write `model` as .pomdp (flat, via to_flat for a MOMDP) or .pomdpx (by extension)."""
+    if _kind(path) == ".pomdp":
+        write_pomdp(model, path)
+    else:
+        write_pomdpx(model, path)
+
+
+def convert(in_path, out_path):
+    """Convert between .pomdp and .pomdpx (or rewrite canonically). Returns the loaded model."""
+    model = load_model(in_path)
+    save_model(model, out_path)
+    return model

@@ -33,7 +33,8 @@ from avr.pomdp.io.errors import ParseError, float_formatter, format_float
 from avr.pomdp.model import ROW_SUM_TOL, ModelError, MOMDP, POMDP, make_momdp, make_pomdp
 
 # Largest dense factor table we fill (a CPT over all its parents and its variable).
-_MAX_TABLE = 100_000_000
+_MAX_TABLE = 64_000_000
+_F64_TABLE = 8_000_000
 # Largest number of joint successor slots (rows x K) while composing factors.
 _MAX_SLOTS = 60_000_000
 
@@ -239,7 +240,8 @@ class _Pomdpx:
         ptype = param.get("type", "TBL").strip()
         if ptype != "TBL":
             raise self.error(param.sourceline, f"Parameter type {ptype!r} not supported (only TBL)")
-        table = np.zeros(dims)
+        # float32 for the big ones (a flat model's [A, S, S] CPT written as one variable)
+        table = np.zeros(dims, dtype=np.float64 if size <= _F64_TABLE else np.float32)
         touched = np.zeros(dims[:len(pvars)], dtype=np.int64)
         axes_vars = pvars + ([] if is_func else [child])
         table_tag = "ValueTable" if is_func else "ProbTable"
@@ -426,11 +428,8 @@ class _Pomdpx:
                 if when == "prev":
                     return state_value(pv)[None, :, None]
                 return self.digit(pv, nx, ny)
-            flat = t.table.reshape(-1, var.size)
-            nnz = (flat > 0).sum(-1)
-            kf = max(int(nnz.max(initial=1)), 1)
-            top = np.argsort(-flat, axis=-1, kind="stable")[:, :kf]       # [P, kf]
-            top_p = np.take_along_axis(flat, top, axis=-1)
+            top, top_p = _row_nonzeros(t.table.reshape(-1, var.size))       # [P, kf]
+            kf = top.shape[1]
             cfg = self.config(t, vals) if t.parents else np.zeros((1, 1, 1), np.int64)
             cfg = np.broadcast_to(cfg, prob.shape)
             if prob.size * kf > _MAX_SLOTS:
@@ -558,6 +557,21 @@ class _Pomdpx:
                    "RewardFunction" if msg.startswith("reward") else "StateTransitionFunction")
             elem = self.sections.get(sec, self.root)
             raise self.error(elem.sourceline, msg) from None
+
+
+def _row_nonzeros(flat):
+    """Non-zeros of each row of [P, n]: (values [P, k] int64, probs [P, k]), k = max row count,
+    padding with value 0 and probability 0."""
+    rows, cols = np.nonzero(flat)
+    counts = np.bincount(rows, minlength=flat.shape[0])
+    k = max(int(counts.max(initial=1)), 1)
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    rank = np.arange(rows.size) - first[rows]
+    top = np.zeros((flat.shape[0], k), dtype=np.int64)
+    top_p = np.zeros((flat.shape[0], k), dtype=np.float64)
+    top[rows, rank] = cols
+    top_p[rows, rank] = flat[rows, cols]
+    return top, top_p
 
 
 def _joint_names(name_lists) -> tuple:
