@@ -32,6 +32,7 @@ class PerceptionConfig:
     normal_radius: float = 0.04
     fpfh_radius: float = 0.063
     segment_gate: float = 0.08       # m: a segment belongs to an object within this of its centre
+    cluster_radius: float = 0.015    # m: Euclidean clustering distance of the segmentation
 
 
 @dataclass(frozen=True)
@@ -48,7 +49,7 @@ class ViewpointConfig:
 @dataclass(frozen=True)
 class RobotConfig:
     payload: str = "hand+camera"
-    base: tuple = (-0.45, 0.0, 0.0)  # robot base position in the table frame (m)
+    base: tuple = (-0.3, 0.0, 0.0)   # robot base position in the table frame (m)
 
 
 @dataclass(frozen=True)
@@ -163,7 +164,15 @@ def _build(cls, data, where: str, source: str):
                               f"'{where or 'top level'}': {', '.join(sorted(fields))})")
         f = fields[key]
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        if dataclasses.is_dataclass(default):
+        if cls is Config and key == "classes":
+            if isinstance(value, list):
+                value = tuple(value)
+            if not (value == "all" or (isinstance(value, tuple) and value
+                                       and all(isinstance(c, str) for c in value))):
+                raise ConfigError(f"{source}: 'classes' must be \"all\" or a non-empty list of "
+                                  f"class names, got {value!r}")
+            kwargs[key] = value
+        elif dataclasses.is_dataclass(default):
             kwargs[key] = _build(type(default), value, dotted, source)
         else:
             kwargs[key] = _coerce(value, default, f"{source}: '{dotted}'")

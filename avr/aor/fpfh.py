@@ -120,25 +120,34 @@ def pair_features(p_s, n_s, p_t, n_t, return_tie: bool = False):
     feature of the reversed pair (t, s) differ (no swap either way, so the source differs);
     for all others pair_features(t, s) == pair_features(s, t) exactly.
     """
-    d = p_t - p_s
-    dist = np.sqrt(np.einsum("ij,ij->i", d, d))
+    # Component-wise ([3, E] rows) arithmetic: no [E, 3] temporaries or np.cross overhead.
+    d = (np.asarray(p_t, np.float64) - np.asarray(p_s, np.float64)).T
+    ns = np.asarray(n_s, np.float64).T
+    nt = np.asarray(n_t, np.float64).T
+    dist = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
     safe = np.where(dist > 0, dist, 1.0)
-    a1 = np.einsum("ij,ij->i", n_s, d) / safe
-    a2 = np.einsum("ij,ij->i", n_t, d) / safe
+    a1 = (ns[0] * d[0] + ns[1] * d[1] + ns[2] * d[2]) / safe
+    a2 = (nt[0] * d[0] + nt[1] * d[1] + nt[2] * d[2]) / safe
     # acos|a1| > acos|a2|  <=>  |a1| < |a2|  (acos is decreasing on [0, 1]).
     swap = np.abs(a1) < np.abs(a2)
-    sw = swap[:, None]
-    u = np.where(sw, n_t, n_s)
-    n2 = np.where(sw, n_s, n_t)
-    dd = np.where(sw, -d, d)
+    u = np.where(swap, nt, ns)                       # [3, E]
+    n2 = np.where(swap, ns, nt)
+    dd = np.where(swap, -d, d)
     f3 = np.where(swap, -a2, a1)
-    v = np.cross(dd, u)
-    vn = np.sqrt(np.einsum("ij,ij->i", v, v))
+    # v = dd x u
+    vx = dd[1] * u[2] - dd[2] * u[1]
+    vy = dd[2] * u[0] - dd[0] * u[2]
+    vz = dd[0] * u[1] - dd[1] * u[0]
+    vn = np.sqrt(vx * vx + vy * vy + vz * vz)
     valid = (dist > 0) & (vn > 0)
-    v = v / np.where(vn > 0, vn, 1.0)[:, None]
-    w = np.cross(u, v)
-    f2 = np.einsum("ij,ij->i", v, n2)
-    f1 = np.arctan2(np.einsum("ij,ij->i", w, n2), np.einsum("ij,ij->i", u, n2))
+    inv = 1.0 / np.where(vn > 0, vn, 1.0)
+    vx, vy, vz = vx * inv, vy * inv, vz * inv
+    # w = u x v
+    wx = u[1] * vz - u[2] * vy
+    wy = u[2] * vx - u[0] * vz
+    wz = u[0] * vy - u[1] * vx
+    f2 = vx * n2[0] + vy * n2[1] + vz * n2[2]
+    f1 = np.arctan2(wx * n2[0] + wy * n2[1] + wz * n2[2], u[0] * n2[0] + u[1] * n2[1] + u[2] * n2[2])
     out = np.stack([f1, f2, f3, dist], axis=-1)
     out[~valid] = 0.0
     if return_tie:
@@ -157,15 +166,16 @@ def _undirected_pairs(tree: cKDTree, points, radius: float):
 def _spfh_from_pairs(points, normals, i, j, num_points: int) -> np.ndarray:
     """SPFH [P, 33] of every point from the undirected neighbour pairs (i < j)."""
     f_ij, tie = pair_features(points[i], normals[i], points[j], normals[j], return_tie=True)
-    f_ji = f_ij.copy()
-    if tie.any():
-        f_ji[tie] = pair_features(points[j[tie]], normals[j[tie]], points[i[tie]], normals[i[tie]])
-    rows = np.concatenate([i, j])
-    feats = np.concatenate([f_ij, f_ji])
-    k = np.bincount(rows, minlength=num_points).astype(np.float64)
+    b_ij = _bins(f_ij)                                                   # [E, 3]
+    b_ji = b_ij
+    if tie.any():   # only ties differ when the pair is reversed
+        b_ji = b_ij.copy()
+        b_ji[tie] = _bins(pair_features(points[j[tie]], normals[j[tie]], points[i[tie]], normals[i[tie]]))
+    k = (np.bincount(i, minlength=num_points) + np.bincount(j, minlength=num_points)).astype(np.float64)
     incr = 100.0 / np.where(k > 0, k, 1.0)
-    flat = rows[:, None] * FPFH_DIM + _bins(feats)
-    hist = np.bincount(flat.ravel(), weights=np.repeat(incr[rows], 3), minlength=num_points * FPFH_DIM)
+    flat = np.concatenate([(i[:, None] * FPFH_DIM + b_ij).ravel(), (j[:, None] * FPFH_DIM + b_ji).ravel()])
+    weights = np.concatenate([np.repeat(incr[i], 3), np.repeat(incr[j], 3)])
+    hist = np.bincount(flat, weights=weights, minlength=num_points * FPFH_DIM)
     return hist.reshape(num_points, FPFH_DIM)
 
 

@@ -14,11 +14,6 @@ from __future__ import annotations
 
 import numpy as np
 
-# Clip |<p, q>| to [0, 1] before arccos: two unit quaternions in float64 can give 1 + 1e-16,
-# whose arccos is NaN.
-_DOT_CLIP = 1.0
-
-
 def yaw_to_quaternion(yaw) -> np.ndarray:
     """Quaternion (w, x, y, z) of a rotation by `yaw` radians about +z. yaw [...] -> [..., 4]."""
     yaw = np.asarray(yaw, dtype=np.float64)
@@ -50,12 +45,14 @@ def quaternion_conjugate(q) -> np.ndarray:
 def quaternion_distance(p, q) -> np.ndarray:
     """Paper 2 eq. (3): K = 2 arccos |<p, q>|, the angle of the rotation p q* in [0, pi].
 
-    p, q [..., 4] unit quaternions (broadcast) -> [...] radians.
+    p, q [..., 4] unit quaternions (broadcast) -> [...] radians. Evaluated as
+    2 atan2(|vec(p q*)|, |<p, q>|) (the scalar part of p q* is <p, q>), which equals the arccos
+    form but stays accurate near 0, where arccos of 1 - 1e-16 would give 1.5e-8 rad.
     """
     p = np.asarray(p, dtype=np.float64)
     q = np.asarray(q, dtype=np.float64)
-    dot = np.abs(np.sum(p * q, axis=-1))
-    return 2.0 * np.arccos(np.clip(dot, 0.0, _DOT_CLIP))
+    s = quaternion_multiply(p, quaternion_conjugate(q))
+    return 2.0 * np.arctan2(np.linalg.norm(s[..., 1:], axis=-1), np.abs(s[..., 0]))
 
 
 def yaw_distance(yaw_hat, yaw, period: float | None = 2.0 * np.pi) -> np.ndarray:

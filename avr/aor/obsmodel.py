@@ -14,8 +14,12 @@ classes merged to one), N scans per (v, f), O observations, K classes.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
+
+# Scans for Pr(o | v, h) are taken at the 12 azimuths of the 30-degree yaw grid.
+NUM_REL_AZIMUTHS = 12
 
 
 @dataclass(frozen=True)
@@ -119,33 +123,96 @@ def laplace_confusion(counts, alpha: float) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------
 # Simulated scans (perception in the loop) and the assembled model.
 
-def simulate_relative_scans(vp_tree, doc_labels, doc_azimuth, class_ids, grid, settings,
-                            scans: int, seed: int, progress=None) -> dict:
-    """Scans of every class at yaw 0 from every viewpoint of `grid` (12 relative azimuths x
-    elevations), `scans` noisy ones each, through the recogniser.
+def scan_grid(planning_grid) -> "recognition.ViewGrid":
+    """The grid the observation-model scans are taken on: the 12 relative azimuths of the
+    30-degree yaw grid at the planning grid's elevations, radius and look height."""
+    from avr.aor import recognition
+    return recognition.ViewGrid.ring(360.0 / NUM_REL_AZIMUTHS, planning_grid.elevations_deg,
+                                     planning_grid.radius, planning_grid.look_height)
+
+
+def simulate_relative_scans(recogniser, class_ids, grid, scans: int, seed: int,
+                            symmetric_shortcut: bool = True, progress: bool = False,
+                            cache_dir=None) -> dict:
+    """`scans` noisy scans of every class at yaw 0 from every viewpoint of `grid` (the 12
+    relative azimuths x elevations, see `scan_grid`), through the recogniser (scan the tabletop,
+    segment, FPFH, VP-tree top match).
 
     Returns top_class [C, Vr, N] int (-1 missed), top_yaw [C, Vr, N] rad (the yaw estimate),
-    centroid [C, Vr, N, 3] (NaN when missed). See avr.aor.recognition for the equivariance that
-    turns these into Pr(o | v, h) for every yaw.
+    centroid [C, Vr, N, 3] (NaN when missed), num_points [C, Vr, N]. See avr.aor.recognition for
+    the equivariance that turns these into Pr(o | v, h) for every yaw.
+
+    symmetric_shortcut: for a rotationally symmetric class the scans from azimuth a are the scans
+    from azimuth 0 rotated by a (exactly, up to the pixel grid), so only azimuth 0 is simulated
+    (N scans per elevation) and rotated copies fill the other azimuths: yaw estimates shifted by
+    a, centroids rotated by a.
+
+    cache_dir: results stored as <cache_dir>/obsscans-<key>.npz, the key hashing the
+    recogniser's training inputs, classes, grid, scans, seed and the perception sources.
     """
-    from avr.aor import recognition
+    from avr.aor import objects, recognition
+    class_ids = tuple(int(objects.class_index(c)) for c in class_ids)
+    if scans < 1:
+        raise ValueError(f"simulate_relative_scans: scans must be >= 1, got {scans}")
+    if grid.num_azimuths != NUM_REL_AZIMUTHS or not np.allclose(
+            grid.azimuths_deg, 360.0 / NUM_REL_AZIMUTHS * np.arange(NUM_REL_AZIMUTHS)):
+        raise ValueError(f"simulate_relative_scans: grid azimuths must be 0, 30, ..., 330 deg "
+                         f"(use obsmodel.scan_grid), got {grid.azimuths_deg}")
+    path = None
+    if cache_dir is not None:
+        key = recognition.cache_key("obsscans", dict(
+            recogniser=dict(classes=recogniser.class_ids, grid=recogniser.train_grid,
+                            settings=recogniser.settings, tree_nodes=recogniser.vp_tree.tree.num_nodes,
+                            tree_checksum=float(recogniser.vp_tree.tree.centroids.sum())),
+            classes=class_ids, grid=grid, scans=scans, seed=seed, shortcut=symmetric_shortcut),
+            modules=recognition._PERCEPTION_MODULES + ("obsmodel",))
+        path = Path(cache_dir) / f"obsscans-{key}.npz"
+        if path.is_file():
+            with np.load(path, allow_pickle=False) as z:
+                return {k: z[k] for k in z.files}
     poses = grid.poses()
-    c_n, v_n = len(class_ids), grid.num
+    c_n, v_n, a_n = len(class_ids), grid.num, grid.num_azimuths
     top_class = np.full((c_n, v_n, scans), -1, np.int64)
     top_yaw = np.zeros((c_n, v_n, scans))
     centroid = np.full((c_n, v_n, scans, 3), np.nan)
+    num_points = np.zeros((c_n, v_n, scans), np.int64)
+    symmetric = [objects.catalogue()[c].symmetric and symmetric_shortcut for c in class_ids]
+    total = sum(grid.num_elevations if s else v_n for s in symmetric) * scans
+    bar = recognition._progress_bar(total, "obs model scans", progress)
     for ci, c in enumerate(class_ids):
         scene = recognition.single_object_scene(c)
-        for k, pose in enumerate(poses):
+        views = [k for k in range(v_n) if not symmetric[ci] or grid.azimuth_index[k] == 0]
+        for k in views:
+            az = grid.azimuth[k]
             for n in range(scans):
                 rng = np.random.default_rng([seed, 2, int(c), k, n])
-                ob = recognition.observe(scene, pose, (0.0, 0.0, 0.0), settings, rng)
-                top_class[ci, k, n], top_yaw[ci, k, n] = recognition.classify(
-                    vp_tree, doc_labels, doc_azimuth, ob, grid.azimuth[k])
+                ob = recogniser.observe(scene, poses[k], (0.0, 0.0), rng)
+                top_class[ci, k, n], top_yaw[ci, k, n] = recogniser.classify(ob, az)
                 centroid[ci, k, n] = ob.centroid
-                if progress is not None:
-                    progress()
-    return dict(top_class=top_class, top_yaw=top_yaw, centroid=centroid)
+                num_points[ci, k, n] = ob.num_points
+                if bar is not None:
+                    bar.update(1)
+        if symmetric[ci]:
+            for k in range(v_n):
+                a = grid.azimuth_index[k]
+                if a == 0:
+                    continue
+                k0 = k - a                                 # same elevation, azimuth 0
+                shift = grid.azimuth[k] - grid.azimuth[k0]
+                top_class[ci, k] = top_class[ci, k0]
+                top_yaw[ci, k] = np.mod(top_yaw[ci, k0] + shift, 2 * np.pi)
+                centroid[ci, k] = rotate_z(centroid[ci, k0], shift)
+                num_points[ci, k] = num_points[ci, k0]
+    if bar is not None:
+        bar.close()
+    out = dict(top_class=top_class, top_yaw=top_yaw, centroid=centroid, num_points=num_points,
+               class_ids=np.array(class_ids, np.int64))
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.stem + ".tmp.npz")
+        np.savez_compressed(tmp, **out)
+        tmp.replace(path)
+    return out
 
 
 def rotate_z(vectors, yaw) -> np.ndarray:
@@ -184,3 +251,77 @@ def assemble(scans: dict, class_pos, hyps: HypothesisSet, layout: ObservationLay
     offset = rotate_z(mean, hyps.hyp_yaw[None, :])
     return dict(obs_prob=laplace_confusion(counts, laplace), counts=counts, offset=offset,
                 obs_ids=ids)
+
+
+@dataclass(frozen=True, eq=False)
+class ObservationModel:
+    """Pr(o | v, h) for the planning viewpoints of `grid` and the hypotheses `hyps`.
+
+    Classes are numbered by their position k in `class_ids` (catalogue indices): hyps.hyp_class,
+    the layout and observation ids all use k. Missed scans are observation `layout.missed`.
+    """
+    obs_prob: np.ndarray      # [V, H, O] rows sum to 1 (Laplace-smoothed counts)
+    counts: np.ndarray        # [V, H, O] int raw counts of the simulated scans
+    offset: np.ndarray        # [V, H, 3] mean (segment centroid - object base position), table frame
+    class_ids: tuple          # [K] catalogue class index of model class k
+    hyps: HypothesisSet
+    layout: ObservationLayout
+    grid: object              # recognition.ViewGrid of the planning viewpoints
+
+    @property
+    def num_observations(self) -> int:
+        return self.layout.num_observations
+
+    def observation(self, top_class, top_yaw) -> np.ndarray:
+        """Observation id(s) of recogniser outputs (catalogue class index or -1, yaw [rad])."""
+        top_class = np.asarray(top_class, np.int64)
+        lookup = np.full(max(max(self.class_ids), int(top_class.max(initial=0))) + 2, -1, np.int64)
+        lookup[np.array(self.class_ids)] = np.arange(len(self.class_ids))
+        k = np.where(top_class >= 0, lookup[np.maximum(top_class, 0)], -1)
+        return observation_id(self.layout, k, top_yaw)
+
+
+def observation_model(recogniser, grid, scans: int = 10, seed: int = 0, yaw_bins: int = 4,
+                      laplace: float = 1.0, classes=None, merge_symmetric: bool = True,
+                      symmetric_shortcut: bool = True, cache_dir=None,
+                      progress: bool = True) -> ObservationModel:
+    """Pr(o | v, h) estimated from `scans` noisy simulated scans per (relative viewpoint, class)
+    (cached in cache_dir, see `simulate_relative_scans`), for the planning ViewGrid `grid` (its
+    azimuths must lie on the 30-degree grid).
+
+    classes: default the recogniser's classes (must be among them). merge_symmetric: one planner
+    hypothesis per symmetric class (yaw undefined) and yaw mod pi for 2-fold ones; False keeps all
+    12 yaws of every class (identical rows for symmetric classes).
+    """
+    from avr.aor import objects
+    class_ids = tuple(recogniser.class_ids) if classes is None else \
+        tuple(int(objects.class_index(c)) for c in classes)
+    extra = set(recogniser.class_ids) - set(class_ids)
+    if extra:
+        raise ValueError(f"observation_model: the recogniser knows classes the model lacks: "
+                         f"{[objects.class_names()[c] for c in sorted(extra)]}; pass classes=None "
+                         f"or train the recogniser on the model's classes")
+    step = 360.0 / NUM_REL_AZIMUTHS
+    az_idx = np.round(np.asarray(grid.azimuths_deg) / step).astype(np.int64)
+    if not np.allclose(az_idx * step, grid.azimuths_deg, atol=1e-6):
+        raise ValueError(f"observation_model: planning azimuths {grid.azimuths_deg} must be multiples "
+                         f"of {step} deg (the yaw grid)")
+    raw = simulate_relative_scans(recogniser, class_ids, scan_grid(grid), scans, seed,
+                                  symmetric_shortcut=symmetric_shortcut, progress=progress,
+                                  cache_dir=cache_dir)
+    cat = objects.catalogue()
+    periods = [cat[c].yaw_period for c in class_ids]
+    names = [cat[c].name for c in class_ids]
+    layout = observation_layout(periods, yaw_bins)
+    k_full = np.repeat(np.arange(len(class_ids)), objects.NUM_YAWS)
+    yaw_full = np.tile(objects.YAWS, len(class_ids))
+    hyps = planner_hypotheses(k_full, yaw_full, periods if merge_symmetric else
+                              [2 * np.pi] * len(class_ids), names)
+    # top_class from the recogniser is a catalogue index: to model class positions.
+    lookup = np.full(objects.num_classes() + 1, -1, np.int64)
+    lookup[np.array(class_ids)] = np.arange(len(class_ids))
+    scans_k = dict(raw, top_class=np.where(raw["top_class"] >= 0, lookup[np.maximum(raw["top_class"], 0)], -1))
+    out = assemble(scans_k, {k: k for k in range(len(class_ids))}, hyps, layout,
+                   az_idx[grid.azimuth_index],
+                   grid.elevation_index, NUM_REL_AZIMUTHS, laplace)
+    return ObservationModel(out["obs_prob"], out["counts"], out["offset"], class_ids, hyps, layout, grid)

@@ -11,8 +11,8 @@ of Atanasov et al. used as the static classifier of paper 2.
   scored by the L1 distance ||q - d||_1 in [0, 2], lower = more similar. With both vectors
   L1-normalised and non-negative, ||q - d||_1 = 2 - 2 sum_i min(q_i, d_i), which is how it is
   computed over the sparse words of q.
-* `build_vp_tree`: simulated training views (avr.aor.sensor) of every hypothesis -> FPFH bags
-  (avr.aor.fpfh.fpfh_bag) -> tree + database.
+* Training from simulated views (scan -> segment -> FPFH bag per view) lives in
+  `avr.aor.recognition.build_recogniser`, which also caches the database on disk.
 """
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ import numpy as np
 from scipy import sparse
 
 from avr.aor import fpfh as fpfh_mod
-from avr.aor import objects, sensor
+from avr.aor import objects
 
 _QUANTIZE_CHUNK = 8192   # features per chunk in the tree descent ([chunk, k, D] distances)
 
@@ -262,18 +262,20 @@ class VPTree:
         return self.hypothesis_scores(self.params.bag(points, camera_position))
 
     # -- persistence
-    def save(self, path) -> None:
-        """Save to an .npz file (NumPy only, no pickle)."""
+    def save(self, path, extra: dict | None = None) -> None:
+        """Save to an .npz file (NumPy only, no pickle); `extra` arrays are stored alongside."""
         dv = self.doc_vectors.tocsr()
+        extra = {f"extra_{k}": np.asarray(v) for k, v in (extra or {}).items()}
         np.savez_compressed(
-            Path(path), centroids=self.tree.centroids, children=self.tree.children,
+            Path(path), **extra, centroids=self.tree.centroids, children=self.tree.children,
             leaf_word=self.tree.leaf_word, idf=self.idf, doc_data=dv.data, doc_indices=dv.indices,
             doc_indptr=dv.indptr, doc_shape=np.array(dv.shape), doc_labels=self.doc_labels,
             meta=np.array(json.dumps({"branching": self.tree.branching, "depth": self.tree.depth,
                                       "params": asdict(self.params), "format": 1})))
 
     @classmethod
-    def load(cls, path) -> "VPTree":
+    def load(cls, path, return_extra: bool = False):
+        """Load a file written by `save`. -> VPTree, or (VPTree, extra dict) with return_extra."""
         path = Path(path)
         try:
             z = np.load(path, allow_pickle=False)
@@ -282,55 +284,9 @@ class VPTree:
                              int(meta["depth"]))
             dv = sparse.csr_matrix((z["doc_data"], z["doc_indices"], z["doc_indptr"]),
                                    shape=tuple(z["doc_shape"])).tocsc()
-            return cls(tree, z["idf"], dv, z["doc_labels"], FeatureParams(**meta["params"]))
+            vp = cls(tree, z["idf"], dv, z["doc_labels"], FeatureParams(**meta["params"]))
+            if return_extra:
+                return vp, {k[len("extra_"):]: z[k] for k in z.files if k.startswith("extra_")}
+            return vp
         except (OSError, KeyError, ValueError) as err:
             raise ValueError(f"{path}: not a VP-tree file ({err})") from err
-
-
-# ----------------------------------------------------------------------------------------------
-# Training from simulated views
-
-def training_bags(classes=None, yaw_indices=None, viewpoints=None, rng=0, noise=None, intrinsics=None,
-                  params: FeatureParams | None = None, progress: bool = True):
-    """FPFH bags of simulated training views of hypotheses.
-
-    classes: class names/indices (default all 23); yaw_indices (default 0..11); viewpoints
-    [V, 4, 4] camera poses around the object at the origin (default 12 poses at 0.6 m,
-    elevations 15-75 deg, looking at 5 cm above the table). -> (bags list, labels [D, 3]).
-    """
-    params = params or FeatureParams()
-    classes = list(range(objects.num_classes())) if classes is None else [objects.class_index(c) for c in classes]
-    yaw_indices = list(range(objects.NUM_YAWS)) if yaw_indices is None else list(yaw_indices)
-    if viewpoints is None:
-        viewpoints = sensor.hemisphere_viewpoints(12, 0.6, (0.0, 0.0, 0.05))
-    viewpoints = np.asarray(viewpoints, dtype=np.float64)
-    rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-    jobs = [(c, r, v) for c in classes for r in yaw_indices for v in range(len(viewpoints))]
-    bags, labels = [], []
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=len(jobs), desc="VP-tree training views", mininterval=2.0)
-    for c, r, v in jobs:
-        pts = sensor.scan_object(c, float(objects.hypothesis_yaw(r)), viewpoints[v], rng=rng, noise=noise,
-                                 intrinsics=intrinsics)
-        bags.append(params.bag(pts, viewpoints[v][:3, 3]))
-        labels.append((c, r, v))
-        if bar is not None:
-            bar.update(1)
-    if bar is not None:
-        bar.close()
-    return bags, np.array(labels, dtype=np.int64).reshape(-1, 3)
-
-
-def build_vp_tree(classes=None, yaw_indices=None, viewpoints=None, rng=0, noise=None, intrinsics=None,
-                  branching: int = 8, depth: int = 4, params: FeatureParams | None = None,
-                  progress: bool = True) -> VPTree:
-    """Train a VP-tree on simulated views (see `training_bags`); Atanasov: branching 16, depth 5."""
-    rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-    bags, labels = training_bags(classes, yaw_indices, viewpoints, rng, noise, intrinsics, params, progress)
-    nonempty = [b for b in bags if len(b)]
-    if not nonempty:
-        raise ValueError("build_vp_tree: no training view produced any feature (objects out of view?)")
-    tree = VocabTree.build(np.concatenate(nonempty), branching, depth, rng, progress=progress)
-    return VPTree.build(tree, bags, labels, params)

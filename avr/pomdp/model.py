@@ -122,20 +122,26 @@ class AlphaVectors:
 # ----------------------------------------------------------------------------------------------
 # Construction and validation (host side, NumPy).
 
+def _where(index_names: Sequence[Optional[str]], idx) -> str:
+    """"action=1, y=2" from axis names and an index; axes named None are left out."""
+    return ", ".join(f"{n}={i}" for n, i in zip(index_names, idx) if n is not None)
+
+
 def _check_finite_nonneg(name: str, arr: np.ndarray, index_names: Sequence[str]) -> None:
     bad = ~np.isfinite(arr) | (arr < 0)
     if bad.any():
         idx = tuple(int(i) for i in np.argwhere(bad)[0])
-        where = ", ".join(f"{n}={i}" for n, i in zip(index_names, idx))
-        raise ModelError(f"{name}: entry at {where} is {arr[idx]!r} (must be finite and >= 0)")
+        where = _where(index_names, idx)
+        raise ModelError(f"{name}: entry at {where} is {float(arr[idx])!r} (must be finite and >= 0)")
 
 
 def _check_rows(name: str, sums: np.ndarray, index_names: Sequence[str], tol: float) -> None:
     bad = np.abs(sums - 1.0) > tol
     if bad.any():
         idx = tuple(int(i) for i in np.argwhere(bad)[0])
-        where = ", ".join(f"{n}={i}" for n, i in zip(index_names, idx))
-        raise ModelError(f"{name}: row at {where} sums to {sums[idx]:.6g}, not 1 (tolerance {tol:g})")
+        where = _where(index_names, idx)
+        at = f" row at {where}" if where else ""
+        raise ModelError(f"{name}:{at} sums to {sums[idx]:.6g}, not 1 (tolerance {tol:g})")
 
 
 def _renormalise(arr: np.ndarray, axis) -> np.ndarray:
@@ -160,10 +166,11 @@ def dense_to_successors(transition: np.ndarray):
 
 def make_momdp(next_x, next_y, next_prob, observation, reward, initial_x, initial_y, discount,
                *, action_names=(), observation_names=(), x_names=(), y_names=(),
-               tol: float = ROW_SUM_TOL, source: str = "model") -> MOMDP:
+               tol: float = ROW_SUM_TOL, source: str = "model", _flat: bool = False) -> MOMDP:
     """Validate arrays and build a MOMDP. Rows within `tol` of 1 are renormalised exactly.
 
-    `source` (e.g. a file name) prefixes every error message.
+    `source` (e.g. a file name) prefixes every error message. `_flat` (used by make_pomdp, X = 1)
+    names the hidden index "state" in messages and leaves x out.
     """
     next_x = np.asarray(next_x, dtype=np.int64)
     next_y = np.asarray(next_y, dtype=np.int64)
@@ -195,12 +202,14 @@ def make_momdp(next_x, next_y, next_prob, observation, reward, initial_x, initia
             bad = (ids < 0) | (ids >= hi)
             if bad.any():
                 i = tuple(int(v) for v in np.argwhere(bad)[0])
-                raise ModelError(f"{nm}: successor id {ids[i]} out of range [0, {hi}) at "
-                                 f"action={i[0]}, x={i[1]}, y={i[2]}")
-        axes = ("action", "x", "y")
+                at = f"state={i[2]}" if _flat else f"x={i[1]}, y={i[2]}"
+                raise ModelError(f"{'next_state' if _flat else nm}: successor id {ids[i]} out of "
+                                 f"range [0, {hi}) at action={i[0]}, {at}")
+        axes = ("action", None, "state") if _flat else ("action", "x", "y")
+        end_axes = ("action", None, "state'") if _flat else ("action", "x'", "y'")
         _check_finite_nonneg("transition", next_prob, axes + ("slot",))
         _check_rows("transition", next_prob.sum(-1), axes, tol)
-        _check_finite_nonneg("observation", observation, axes + ("obs",))
+        _check_finite_nonneg("observation", observation, end_axes + ("obs",))
         # Observation rows only matter where some transition can end; rows of unreachable
         # (a, x', y') may be all-zero in hand-written files, so only reachable rows are checked.
         reach = np.zeros((a, x, y), dtype=bool)
@@ -208,15 +217,16 @@ def make_momdp(next_x, next_y, next_prob, observation, reward, initial_x, initia
         live = next_prob > 0
         reach[ai[live], next_x[live], next_y[live]] = True
         obs_sum = observation.sum(-1)
-        _check_rows("observation", np.where(reach, obs_sum, 1.0), ("action", "x'", "y'"), tol)
+        _check_rows("observation", np.where(reach, obs_sum, 1.0), end_axes, tol)
         if not np.isfinite(reward).all():
             i = tuple(int(v) for v in np.argwhere(~np.isfinite(reward))[0])
-            raise ModelError(f"reward: entry at action={i[0]}, x={i[1]}, y={i[2]} is {reward[i]!r}")
+            raise ModelError(f"reward: entry at {_where(axes, i)} is {float(reward[i])!r}")
         _check_finite_nonneg("initial_x", initial_x, ("x",))
         _check_rows("initial_x", np.array(initial_x.sum()), (), tol)
-        _check_finite_nonneg("initial_y", initial_y, ("x", "y"))
+        init_name, init_axes = ("initial_belief", (None, "state")) if _flat else ("initial_y", ("x", "y"))
+        _check_finite_nonneg(init_name, initial_y, init_axes)
         # Only the rows of x values that can start need to be distributions.
-        _check_rows("initial_y", np.where(initial_x > 0, initial_y.sum(-1), 1.0), ("x",), tol)
+        _check_rows(init_name, np.where(initial_x > 0, initial_y.sum(-1), 1.0), init_axes[:1], tol)
     except ModelError as err:
         raise ModelError(f"{source}: {err}") from None
     next_prob = _renormalise(next_prob, -1)
@@ -258,11 +268,23 @@ def make_pomdp(transition=None, observation=None, reward=None, discount=0.95, in
         raise ModelError(f"{source}: observation must be [A, S, O], got {observation.shape}")
     if reward.ndim != 2:
         raise ModelError(f"{source}: reward must be [A, S], got {reward.shape}")
+    a = next_prob.shape[0]
+    initial_belief = np.asarray(initial_belief)
+    for nm, arr, want in (("next_state", next_state.shape, next_prob.shape),
+                          ("observation", observation.shape[:2], (a, s)),
+                          ("reward", reward.shape, (a, s)),
+                          ("initial_belief", initial_belief.shape, (s,))):
+        if tuple(arr) != tuple(want):
+            dims = {"next_state": f"[A={a}, S={s}, K={next_prob.shape[2]}]",
+                    "observation": f"[A={a}, S={s}, O]", "reward": f"[A={a}, S={s}]",
+                    "initial_belief": f"[S={s}]"}[nm]
+            full = observation.shape if nm == "observation" else arr
+            raise ModelError(f"{source}: {nm} must be {dims}, got {tuple(full)}")
     m = make_momdp(
         np.zeros_like(next_state)[:, None], next_state[:, None], next_prob[:, None],
         observation[:, None], reward[:, None], np.ones(1), np.asarray(initial_belief)[None],
         discount, action_names=action_names, observation_names=observation_names,
-        y_names=state_names, tol=tol, source=source)
+        y_names=state_names, tol=tol, source=source, _flat=True)
     return POMDP(next_state=m.next_y[:, 0], next_prob=m.next_prob[:, 0],
                  observation=m.observation[:, 0], reward=m.reward[:, 0],
                  initial_belief=m.initial_y[0], discount=m.discount,

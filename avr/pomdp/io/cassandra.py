@@ -7,6 +7,12 @@ and T/O/R statements in single-entry, row and matrix forms with `*` wildcards an
 `uniform` keywords. Later statements override earlier ones entry by entry, `#` starts a comment.
 Statements must begin a line (every file in the wild does).
 
+Speed: the file is tokenised with NumPy (byte classes -> token start/end arrays), and the
+single-entry statements that make up the bulk of big files (`T: a : s : s' p`, `O: a : s' : o p`,
+`R: a : s : * : * r`) are decoded as whole columns: indices by vectorised digit/hash lookup,
+probabilities by exact vectorised decimal parsing (mantissa / 10^k, correctly rounded). Only the
+other statements (wildcards, rows, matrices, keywords) go through per-statement Python.
+
 The reader never builds a dense [A, S, S] tensor: transitions are collected as COO triples in
 statement order (a wildcard block too large to expand becomes a "clear" of the block plus its
 non-zeros), resolved last-writer-wins, and packed into padded successor lists. Observations are
@@ -23,11 +29,10 @@ import numpy as np
 from avr.pomdp.io.errors import ParseError, float_formatter, format_float
 from avr.pomdp.model import ROW_SUM_TOL, ModelError, POMDP, make_pomdp, to_flat
 
-_STATEMENT = re.compile(
-    r"^[ \t]*(discount|values|states|actions|observations|start[ \t]+include|start[ \t]+exclude"
-    r"|start|T|O|R)[ \t]*:", re.MULTILINE)
-_COMMENT = re.compile(r"#[^\n]*")
 _NAME = re.compile(r"^[A-Za-z][^\s:#*]*$")
+_KEYWORDS = ("discount", "values", "states", "actions", "observations", "start")
+_KW_NAMES = dict(enumerate(_KEYWORDS + ("start include", "start exclude")))
+_KW_NAMES.update({ord("T"): "T", ord("O"): "O", ord("R"): "R"})
 
 # A wildcard/row/matrix block with more entries than this is stored as a clear of the block plus
 # its non-zero entries (so `T: * : * : * 0.0` on 12,545 states costs nothing).
@@ -38,20 +43,199 @@ _MAX_NONZEROS = 40_000_000
 _MAX_DENSE = 200_000_000
 # Probabilities above 1 by more than this are rejected at the statement (rows are checked later).
 _PROB_TOL = ROW_SUM_TOL
+# Tokens longer than this are decoded one by one (names and numbers are far shorter).
+_MAX_FAST_TOKEN = 40
 
+
+# ---------------------------------------------------------------------------------------------
+# Vectorised tokeniser
+
+class _Tokens:
+    """Whitespace/':'-separated tokens of a byte buffer (comments blanked), as arrays.
+
+    buf [n] uint8 (comments replaced by spaces), start/end [M] byte offsets, line [M] 1-based.
+    ':' is always a token of its own.
+    """
+
+    def __init__(self, data: bytes):
+        b = np.frombuffer(data, np.uint8)
+        newlines = np.flatnonzero(b == 10)
+        hashes = np.flatnonzero(b == 35)
+        if hashes.size:
+            # '#' to the end of its line -> spaces (offsets, hence line numbers, are kept).
+            stop = np.searchsorted(newlines, hashes)
+            stop = np.where(stop < newlines.size, newlines[np.minimum(stop, newlines.size - 1)],
+                            b.size)
+        if 0 < hashes.size <= 10_000:
+            b = b.copy()
+            for h, e in zip(hashes.tolist(), stop.tolist()):
+                b[h:e] = 32
+        elif hashes.size:
+            delta = np.zeros(b.size + 1, np.int32)
+            np.add.at(delta, hashes, 1)
+            np.add.at(delta, stop, -1)
+            b = np.where(np.cumsum(delta[:-1]) > 0, np.uint8(32), b)
+        self.buf = b
+        self.newlines = newlines
+        sep = b <= 32
+        colon = b == 58
+        brk = sep | colon
+        word = ~sep
+        first = np.empty_like(brk)
+        last = np.empty_like(brk)
+        if b.size:
+            first[0], last[-1] = True, True
+            first[1:], last[:-1] = brk[:-1], brk[1:]
+        self.start = np.flatnonzero(word & (first | colon))
+        self.end = np.flatnonzero(word & (last | colon)) + 1
+        self.line = np.searchsorted(newlines, self.start) + 1
+        self.length = self.end - self.start
+        self.first_byte = b[self.start] if self.start.size else np.zeros(0, np.uint8)
+        self.is_colon = self.first_byte == 58
+
+    def text(self, k: int) -> str:
+        return self.buf[self.start[k]:self.end[k]].tobytes().decode("latin-1")
+
+    def span(self, lo: int, hi: int) -> str:
+        """Text of the bytes [lo, hi)."""
+        return self.buf[lo:hi].tobytes().decode("latin-1")
+
+    def matrix(self, ids: np.ndarray, width: int) -> np.ndarray:
+        """Bytes of tokens `ids` left-aligned in a [len(ids), width] uint8 array, 0-padded."""
+        cols = np.arange(width)
+        pos = self.start[ids][:, None] + cols
+        mat = self.buf[np.minimum(pos, self.buf.size - 1)]
+        return np.where(cols < self.length[ids][:, None], mat, np.uint8(0))
+
+
+def _hash_rows(mat: np.ndarray) -> np.ndarray:
+    """FNV-1a-style 64-bit hash of each 0-padded byte row. [M, W] uint8 -> [M] uint64"""
+    h = np.full(mat.shape[0], 14695981039346656037, dtype=np.uint64)
+    prime = np.uint64(1099511628211)
+    with np.errstate(over="ignore"):
+        for c in range(mat.shape[1]):
+            h = (h ^ mat[:, c].astype(np.uint64)) * prime
+    return h
+
+
+class _Lookup:
+    """Vectorised token -> index for one kind (states, actions or observations).
+
+    Digit tokens are 0-based numbers; other tokens are looked up among the declared names by
+    hash, then verified byte for byte. '*' gives -1, anything unknown -2."""
+
+    def __init__(self, names: tuple, count: int):
+        self.count = count
+        self.names = names
+        self.table = None
+        if names:
+            width = max(len(n) for n in names)
+            mat = np.zeros((len(names), width), np.uint8)
+            for k, n in enumerate(names):
+                raw = n.encode("latin-1")
+                mat[k, :len(raw)] = np.frombuffer(raw, np.uint8)
+            h = _hash_rows(mat)
+            order = np.argsort(h)
+            if np.unique(h).size == h.size:   # else (never seen) names go through a dict
+                self.table = (h[order], order, mat)
+            self.dict = {n: k for k, n in enumerate(names)}
+
+    def __call__(self, tok: _Tokens, ids: np.ndarray) -> np.ndarray:
+        out = np.full(ids.size, -2, np.int64)
+        if not ids.size:
+            return out
+        length = tok.length[ids]
+        fb = tok.first_byte[ids]
+        out[(length == 1) & (fb == 42)] = -1
+        short = np.flatnonzero(length <= 18)
+        if short.size:
+            width = int(length[short].max())
+            mat = tok.matrix(ids[short], width)
+            digit = ((mat >= 48) & (mat <= 57)) | (mat == 0)
+            isnum = digit.all(1)
+            val = np.zeros(short.size, np.int64)
+            for c in range(width):
+                val = np.where(c < length[short], val * 10 + (mat[:, c].astype(np.int64) - 48), val)
+            num = short[isnum]
+            out[num] = np.where(val[isnum] < self.count, val[isnum], -2)
+        if not self.names:
+            return out
+        todo = np.flatnonzero(out == -2)
+        if not todo.size:
+            return out
+        if self.table is not None and int(length[todo].max()) <= self.table[2].shape[1]:
+            hashes, order, names_mat = self.table
+            width = names_mat.shape[1]
+            mat = tok.matrix(ids[todo], width)
+            h = _hash_rows(mat)
+            pos = np.minimum(np.searchsorted(hashes, h), hashes.size - 1)
+            cand = order[pos]
+            ok = (hashes[pos] == h) & (names_mat[cand] == mat).all(1)
+            out[todo[ok]] = cand[ok]
+            todo = todo[~ok]
+            # tokens longer than every name, or unknown, stay -2
+        else:
+            for j in todo.tolist():
+                out[j] = self.dict.get(tok.text(int(ids[j])), -2)
+        return out
+
+
+def _parse_numbers(tok: _Tokens, ids: np.ndarray):
+    """Floats of tokens `ids`. Returns (values [M] float64, bad [M] bool).
+
+    Plain decimals of up to 15 digits are parsed exactly as int mantissa / 10^k (both exact in
+    float64, so the quotient is the correctly rounded value, the same as float(text)); anything
+    else (exponents, long mantissas) goes through float() one token at a time."""
+    vals = np.zeros(ids.size, np.float64)
+    bad = np.zeros(ids.size, bool)
+    if not ids.size:
+        return vals, bad
+    length = tok.length[ids]
+    short = np.flatnonzero(length <= 17)
+    rest = np.flatnonzero(length > 17)
+    if short.size:
+        width = int(length[short].max())
+        mat = tok.matrix(ids[short], width)
+        ln = length[short]
+        cols = np.arange(width)
+        inside = cols < ln[:, None]
+        sign = mat[:, 0] == 45
+        lead = (mat[:, 0] == 45) | (mat[:, 0] == 43)
+        isdig = (mat >= 48) & (mat <= 57)
+        isdot = mat == 46
+        body = inside & ~(lead[:, None] & (cols == 0))
+        ndots = (isdot & body).sum(1)
+        ndig = (isdig & body).sum(1)
+        simple = ((isdig | isdot) | ~body).all(1) & (ndots <= 1) & (ndig >= 1) & (ndig <= 15)
+        dotpos = np.where(ndots == 1, np.argmax(isdot & body, 1), ln)
+        mant = np.zeros(short.size, np.int64)
+        for c in range(width):
+            d = isdig[:, c] & body[:, c]
+            mant = np.where(d, mant * 10 + (mat[:, c].astype(np.int64) - 48), mant)
+        frac = np.where(ndots == 1, ln - dotpos - 1, 0)
+        v = mant / np.power(10.0, frac)
+        vals[short] = np.where(sign, -v, v)
+        rest = np.concatenate([rest, short[~simple]])
+    for j in rest.tolist():
+        try:
+            vals[j] = float(tok.text(int(ids[j])))
+        except ValueError:
+            bad[j] = True
+    return vals, bad
+
+
+# ---------------------------------------------------------------------------------------------
+# Reader
 
 class _Cassandra:
-    """One parse of one file. Statement i has line self.lines[i]."""
+    """One parse of one file. Statement i has line self.lines[i], keyword self.kw(i), and body
+    (the text after its ':') buf[body_start[i]:body_end[i]]."""
 
     def __init__(self, path: str, data: bytes):
         self.path = path
-        text = data.decode("latin-1")
-        # Blank out comments keeping every offset, so positions still map to lines.
-        if "#" in text:
-            text = _COMMENT.sub(lambda m: " " * len(m.group(0)), text)
-        self.text = text
-        self.newlines = np.flatnonzero(np.frombuffer(data, np.uint8) == 10)
-        self.last_line = int(self.newlines.size + (0 if data.endswith(b"\n") else 1))
+        self.tok = _Tokens(data)
+        self.last_line = int(self.tok.newlines.size + (0 if data.endswith(b"\n") or not data
+                                                         else 1))
         self.discount = None
         self.values = "reward"
         self.names = {}      # kind -> tuple of names (or () when given by count)
@@ -62,7 +246,10 @@ class _Cassandra:
 
     # ------------------------------------------------------------------ errors and lookups
     def line_at(self, pos: int) -> int:
-        return int(np.searchsorted(self.newlines, pos, side="left")) + 1
+        return int(np.searchsorted(self.tok.newlines, pos, side="left")) + 1
+
+    def body(self, i: int) -> str:
+        return self.tok.span(self.body_start[i], self.body_end[i])
 
     def error(self, i: int, message: str, offset: int = 0) -> ParseError:
         line = self.lines[i] if i >= 0 else self.last_line
@@ -92,8 +279,9 @@ class _Cassandra:
             arr = np.array(toks, dtype=np.float64)
         except ValueError:
             bad = next(t for t in toks if not _is_float(t))
-            off = self.text.find(bad, self.body_start[i], self.body_end[i]) - self.body_start[i]
-            raise self.error(i, f"{what}: {bad!r} is not a number", off) from None
+            body = self.body(i)
+            raise self.error(i, f"{what}: {bad!r} is not a number", _token_offset(body, bad)) \
+                from None
         if arr.size != count:
             raise self.error(i, f"{what}: expected {count} numbers, got {arr.size}")
         if not np.isfinite(arr).all():
@@ -109,32 +297,74 @@ class _Cassandra:
             p = float(tok)
         except ValueError:
             raise self.error(i, f"{what}: {tok!r} is not a number") from None
+        if not np.isfinite(p):
+            raise self.error(i, f"{what}: non-finite value {tok}")
         if not (0.0 <= p <= 1.0 + _PROB_TOL):
             raise self.error(i, f"{what}: probability {tok} outside [0, 1]")
         return p
 
-    # ------------------------------------------------------------------ the parse
-    def parse(self) -> POMDP:
-        text = self.text
-        matches = list(_STATEMENT.finditer(text))
-        head = text[:matches[0].start()] if matches else text
-        if head.strip():
-            off = len(head) - len(head.lstrip())
-            raise ParseError(self.path, self.line_at(off),
-                             f"unexpected text {head.split()[0]!r} before the first statement")
-        if not matches:
-            raise ParseError(self.path, 1, "no statements (expected 'discount:', 'states:', ...)")
-        kws = [m.group(1) for m in matches]
-        starts = np.array([m.start(1) for m in matches], dtype=np.int64)
-        self.lines = (np.searchsorted(self.newlines, starts, side="left") + 1).tolist()
-        self.body_start = [m.end() for m in matches]
-        self.body_end = [m.start() for m in matches[1:]] + [len(text)]
-        n = len(matches)
+    # ------------------------------------------------------------------ statements
+    def statements(self):
+        """Find statement keywords: the first token of a line followed by ':' (or `start
+        include|exclude :`). Sets kw_tok, kw_code, lines, body_start/body_end, body_tok/body_ntok."""
+        tok = self.tok
+        m = tok.start.size
+        line_first = np.ones(m, bool)
+        line_first[1:] = tok.line[1:] != tok.line[:-1]
+        next_colon = np.zeros(m, bool)
+        next_colon[:-1] = tok.is_colon[1:]
+        next2_colon = np.zeros(m, bool)
+        next2_colon[:-2] = tok.is_colon[2:]
+        tor = line_first & next_colon & (tok.length == 1) & np.isin(tok.first_byte, (79, 82, 84))
+        kw_tok = np.flatnonzero(tor)
+        code = tok.first_byte[kw_tok].astype(np.int64)
+        colon_tok = kw_tok + 1
+        # The other keywords are few: decode them one by one.
+        other = np.flatnonzero(line_first & ~tor & (tok.length > 1) & (next_colon | next2_colon))
+        extra_tok, extra_code, extra_colon = [], [], []
+        for k in other.tolist():
+            word = tok.text(k)
+            if word not in _KEYWORDS:
+                continue
+            if next_colon[k]:
+                extra_tok.append(k); extra_code.append(_KEYWORDS.index(word)); extra_colon.append(k + 1)
+            elif word == "start":
+                second = tok.text(k + 1)
+                if second in ("include", "exclude"):
+                    extra_tok.append(k); extra_colon.append(k + 2)
+                    extra_code.append(len(_KEYWORDS) + (second == "exclude"))
+        if extra_tok:
+            kw_tok = np.concatenate([kw_tok, extra_tok])
+            code = np.concatenate([code, extra_code])
+            colon_tok = np.concatenate([colon_tok, extra_colon])
+            order = np.argsort(kw_tok, kind="stable")
+            kw_tok, code, colon_tok = kw_tok[order], code[order], colon_tok[order]
+        self.kw_tok = kw_tok.astype(np.int64)
+        self.kw_code = code.astype(np.int64)   # ord('T'|'O'|'R') or an index into _KW_NAMES
+        self.lines = tok.line[self.kw_tok]
+        colon_tok = colon_tok.astype(np.int64)
+        self.body_start = tok.end[colon_tok]
+        self.body_end = np.append(tok.start[self.kw_tok[1:]], tok.buf.size)
+        self.body_tok = colon_tok + 1
+        self.body_ntok = np.append(self.kw_tok[1:], m) - self.body_tok
 
+    def kw(self, i: int) -> str:
+        return _KW_NAMES[int(self.kw_code[i])]
+
+    def parse(self) -> POMDP:
+        tok = self.tok
+        self.statements()
+        n = int(self.kw_tok.size)
+        head_end = int(self.kw_tok[0]) if n else tok.start.size
+        if head_end > 0:
+            raise ParseError(self.path, int(tok.line[0]),
+                             f"unexpected text {tok.text(0)!r} before the first statement")
+        if not n:
+            raise ParseError(self.path, 1, "no statements (expected 'discount:', 'states:', ...)")
         i = 0
         # Preamble: everything up to the first T/O/R.
-        while i < n and kws[i] not in ("T", "O", "R"):
-            self.preamble(i, kws[i], text[self.body_start[i]:self.body_end[i]])
+        while i < n and self.kw(i) not in ("T", "O", "R"):
+            self.preamble(i, self.kw(i), self.body(i))
             i += 1
         for kind, key in (("state", "states"), ("action", "actions"), ("observation",
                                                                         "observations")):
@@ -150,61 +380,82 @@ class _Cassandra:
             raise self.error(i if i < n else -1, f"observation tensor A*S*O = {A * S * O} too large")
         self.obs = np.zeros((A, S, O))
         self.obs_stmt = np.full((A, S), -1, dtype=np.int64)
-        self.pend_o = ([], [], [], [], [])
-        self.t_single = ([], [], [], [], [])
         self.t_chunks = []
         self.t_clears = []
         self.r_rules = []
-        amap, smap, omap = self.maps["action"], self.maps["state"], self.maps["observation"]
-        ta, ts, tt, tv, ti = self.t_single
-        oa, os_, oo, ov, oi = self.pend_o
+        look = {kind: _Lookup(self.names[kind], self.sizes[kind])
+                for kind in ("action", "state", "observation")}
+
+        # ---- the bulk: single-entry statements decoded as columns
+        first_tor = i
+        stmt = np.arange(first_tor, n)
+        kwb = self.kw_code[first_tor:]
+        bt, bn = self.body_tok[first_tor:], self.body_ntok[first_tor:]
+        col = tok.is_colon
+        mt = tok.start.size
+
+        def pattern(ntok, colons):
+            """Statements whose body has `ntok` tokens with ':' exactly at `colons`."""
+            ok = bn == ntok
+            idx = np.flatnonzero(ok)
+            for off in range(ntok):
+                pos = np.minimum(bt[idx] + off, mt - 1)
+                want = off in colons
+                idx = idx[col[pos] == want]
+            return idx
+
+        fast = np.zeros(stmt.size, bool)
         tol1 = 1.0 + _PROB_TOL
-        bs, be = self.body_start, self.body_end
-        for i in range(i, n):
-            kw = kws[i]
-            body = text[bs[i]:be[i]]
-            parts = body.split(":")
-            # Fast paths: single entries naming every index (the bulk of big files).
+        self.t_fast = None
+        self.o_fast = None
+        self.r_fast = None
+        for letter, kinds in ((84, ("action", "state", "state")),
+                              (79, ("action", "state", "observation"))):
+            idx = pattern(6, (1, 3))
+            idx = idx[kwb[idx] == letter]
+            base = bt[idx]
+            a = look[kinds[0]](tok, base)
+            s = look[kinds[1]](tok, base + 2)
+            t = look[kinds[2]](tok, base + 4)
+            p, bad = _parse_numbers(tok, base + 5)
+            ok = (a >= 0) & (s >= 0) & (t >= 0) & ~bad & (p >= 0) & (p <= tol1)
+            fast[idx[ok]] = True
+            cols = (a[ok], s[ok], t[ok], p[ok], stmt[idx[ok]])
+            if letter == 84:
+                self.t_fast = cols
+            else:
+                self.o_fast = cols
+        idx = pattern(8, (1, 3, 5))
+        idx = idx[kwb[idx] == 82]
+        base = bt[idx]
+        a = look["action"](tok, base)
+        s = look["state"](tok, base + 2)
+        t = look["state"](tok, base + 4)
+        o = look["observation"](tok, base + 6)
+        v, bad = _parse_numbers(tok, base + 7)
+        ok = (a >= 0) & (s >= 0) & (t == -1) & (o == -1) & ~bad & np.isfinite(v)
+        fast[idx[ok]] = True
+        self.r_fast = (a[ok], s[ok], v[ok], stmt[idx[ok]])
+
+        # ---- everything else, one statement at a time, in file order
+        o_done = 0
+        o_stmt = self.o_fast[4]
+        for i in stmt[~fast].tolist():
+            kw = self.kw(i)
+            parts = self.body(i).split(":")
             if kw == "T":
-                if len(parts) == 3:
-                    a = amap.get(parts[0].strip())
-                    s = smap.get(parts[1].strip())
-                    toks = parts[2].split()
-                    if a is not None and s is not None and len(toks) == 2:
-                        t = smap.get(toks[0])
-                        if t is not None:
-                            try:
-                                p = float(toks[1])
-                            except ValueError:
-                                p = -1.0
-                            if 0.0 <= p <= tol1:
-                                ta.append(a); ts.append(s); tt.append(t); tv.append(p); ti.append(i)
-                                continue
                 self.statement_t(i, parts)
             elif kw == "O":
-                if len(parts) == 3:
-                    a = amap.get(parts[0].strip())
-                    s = smap.get(parts[1].strip())
-                    toks = parts[2].split()
-                    if a is not None and s is not None and len(toks) == 2:
-                        o = omap.get(toks[0])
-                        if o is not None:
-                            try:
-                                p = float(toks[1])
-                            except ValueError:
-                                p = -1.0
-                            if 0.0 <= p <= tol1:
-                                oa.append(a); os_.append(s); oo.append(o); ov.append(p); oi.append(i)
-                                continue
-                self.flush_o()
+                upto = int(np.searchsorted(o_stmt, i))
+                self.apply_o(o_done, upto)
+                o_done = upto
                 self.statement_o(i, parts)
             elif kw == "R":
                 self.statement_r(i, parts)
             else:
                 raise self.error(i, f"'{kw}:' must come before the T/O/R statements")
-        self.flush_o()
+        self.apply_o(o_done, o_stmt.size)
         return self.build()
-
     # ------------------------------------------------------------------ preamble
     def preamble(self, i: int, kw: str, body: str):
         toks = body.split()
@@ -367,9 +618,8 @@ class _Cassandra:
         """Resolve T entries: last statement wins per (a, s, s'). Returns COO (row, t, p) sorted
         by row = a * S + s, and the last statement touching each row."""
         A, S = self.sizes["action"], self.sizes["state"]
-        ta, ts, tt, tv, ti = self.t_single
-        cols = [np.array(ta, np.int64), np.array(ts, np.int64), np.array(tt, np.int64),
-                np.array(tv, np.float64), np.array(ti, np.int64)]
+        cols = [np.asarray(c, dt) for c, dt in
+                zip(self.t_fast, (np.int64, np.int64, np.int64, np.float64, np.int64))]
         if self.t_chunks:
             cols = [np.concatenate([cols[k]] + [np.asarray(ch[k]) for ch in self.t_chunks])
                     for k in range(5)]
@@ -399,22 +649,18 @@ class _Cassandra:
         return row[nz], t[nz], v[nz], row_stmt
 
     # ------------------------------------------------------------------ observations
-    def flush_o(self):
-        oa, os_, oo, ov, oi = self.pend_o
-        if not oa:
+    def apply_o(self, lo: int, hi: int):
+        """Write the single-entry O statements lo..hi-1 (in file order) into the tensor."""
+        if hi <= lo:
             return
         S, O = self.sizes["state"], self.sizes["observation"]
-        a = np.array(oa, np.int64)
-        s = np.array(os_, np.int64)
-        key = (a * S + s) * O + np.array(oo, np.int64)
+        a, s, o, p, stmt = (c[lo:hi] for c in self.o_fast)
+        key = (a * S + s) * O + o
         # Keep the last occurrence of each key (later statements override).
         _, first_rev = np.unique(key[::-1], return_index=True)
         pick = key.size - 1 - first_rev
-        self.obs.reshape(-1)[key[pick]] = np.array(ov)[pick]
-        stmt = np.array(oi, np.int64)
+        self.obs.reshape(-1)[key[pick]] = p[pick]
         np.maximum.at(self.obs_stmt.reshape(-1), (a * S + s)[pick], stmt[pick])
-        for lst in self.pend_o:
-            lst.clear()
 
     def statement_o(self, i: int, parts):
         S, O = self.sizes["state"], self.sizes["observation"]
@@ -503,21 +749,22 @@ class _Cassandra:
         if A * S * kk * oo > _MAX_DENSE:
             raise self.error(rules[0][0], f"reward grid A*S*K*O = {A * S * kk * oo} too large")
         grid = np.zeros((A, S, kk, oo))     # R at (a, s, successor slot, o)
-        pend_a, pend_s, pend_v = [], [], []
+        fa, fs, fv, fstmt = self.r_fast
+        done = 0
 
-        def flush():
-            if pend_a:
-                key = np.array(pend_a, np.int64) * S + np.array(pend_s, np.int64)
+        def flush(upto):
+            """Write the single-entry `R: a : s : * : * r` statements before statement upto."""
+            nonlocal done
+            hi = int(np.searchsorted(fstmt, upto))
+            if hi > done:
+                key = fa[done:hi] * S + fs[done:hi]
                 _, first_rev = np.unique(key[::-1], return_index=True)
                 pick = key.size - 1 - first_rev
-                grid.reshape(A * S, kk * oo)[key[pick]] = np.array(pend_v)[pick][:, None]
-                pend_a.clear(); pend_s.clear(); pend_v.clear()
+                grid.reshape(A * S, kk * oo)[key[pick]] = fv[done:hi][pick][:, None]
+                done = hi
 
         for i, a, s, t, o, form, val in rules:
-            if form == "scalar" and a is not None and s is not None and t is None and o is None:
-                pend_a.append(a); pend_s.append(s); pend_v.append(val)
-                continue
-            flush()
+            flush(i)
             sa = slice(None) if a is None else slice(a, a + 1)
             ss = slice(None) if s is None else slice(s, s + 1)
             view = grid[sa, ss]                                  # [a, s, kk, oo]
@@ -532,7 +779,7 @@ class _Cassandra:
             else:
                 hit = (next_state[sa, ss] == t)[..., None]          # [a, s, K, 1]
                 target[...] = np.where(hit, value, target)
-        flush()
+        flush(np.iinfo(np.int64).max)
         p = next_prob.astype(np.float64)
         if need_o:
             o_next = obs[np.arange(A)[:, None, None], next_state]   # [A, S, K, O]
@@ -599,6 +846,14 @@ class _Cassandra:
     def name(self, kind: str, idx: int) -> str:
         names = self.names[kind]
         return repr(names[idx]) if names else str(idx)
+
+
+def _token_offset(body: str, token: str) -> int:
+    """Offset of the first whole token `token` in `body` (tokens split at whitespace and ':')."""
+    for m in re.finditer(r"[^\s:]+", body):
+        if m.group() == token:
+            return m.start()
+    return 0
 
 
 def _is_float(tok: str) -> bool:

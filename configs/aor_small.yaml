@@ -1,0 +1,50 @@
+# Paper 2, small: 6 classes (the four targets plus two confusable cylinders), coarse camera, few
+# scans; finishes in minutes on a 2-core CPU (first run; a rerun reuses the cached stages).
+seed: 0
+cache_dir: .cache/aor
+classes: [mug, bottle, handlebottle, glasses, can, paper_cup]
+perception:
+  width: 128
+  height: 96
+  tree_branching: 8
+  tree_levels: 3
+  train_azimuth_step_deg: 30.0
+  train_elevations_deg: [20.0, 45.0, 70.0]
+viewpoints:
+  azimuth_step_deg: 30.0
+  elevations_deg: [20.0, 45.0, 70.0]
+  radius: 0.6
+  look_height: 0.08
+robot:
+  payload: hand+camera
+  base: [-0.3, 0.0, 0.0]
+training:
+  scans: 4
+obs:
+  yaw_bins: 4
+  laplace: 1.0
+cost:
+  wrong_class: 4.0
+  orientation_weight: 1.0
+  move_fixed: 0.05
+  move_per_m: 0.5
+proposed:
+  lambda_m: 0.05
+  lambda_e: 0.3
+solver:
+  timeout: 30.0
+  precision: 0.001
+  discount: 0.99
+  lookahead: true
+greedy:
+  beta: 2.0
+random:
+  stop_belief: 0.9
+  max_steps: 6
+eval:
+  targets: [mug, bottle, handlebottle, glasses]
+  runs: 5
+  test_scans: 3
+  horizon: 10
+  target_position: [0.0, 0.0]
+  target_yaw_deg: 60.0
