@@ -4,7 +4,6 @@
     avr solve --example tiger --json
     avr simulate FILE POLICY [--episodes N] [--horizon H] [--seed K] [--lookahead] [--json]
     avr convert IN OUT
-    avr demo [--timeout S] [--json]
 
 With --json the LAST line of stdout is one JSON object (keys in docs/cli.md); progress goes to
 stderr. Errors (malformed file, bad argument, missing file) print ONE line on stderr,
@@ -196,10 +195,34 @@ def cmd_solve(args) -> int:
     return 0
 
 
+def _policy_line(path, vector) -> int:
+    """Line of the `vector`-th <Vector> of a .policy file (of <AlphaVector> when None); 0 if unknown."""
+    try:
+        from lxml import etree
+        block = etree.parse(str(path)).getroot().find("AlphaVector")
+        if vector is None:
+            return int(block.sourceline or 0)
+        vectors = [v for v in block if isinstance(v.tag, str)]
+        return int(vectors[vector].sourceline or 0)
+    except Exception:  # noqa: BLE001 - only decorates a message; the policy was read already
+        return 0
+
+
+def _check_policy(model, alphas, policy_path) -> None:
+    """Vectors that do not fit the model: one line "POLICY:LINE: message"."""
+    from avr.pomdp.policy import PolicyError, check_alphas
+    try:
+        check_alphas(model, alphas, source=str(policy_path))
+    except PolicyError as err:
+        line = _policy_line(policy_path, err.vector) if Path(str(policy_path)).is_file() else 0
+        raise CliError(f"{policy_path}:{line}: {err.detail}" if line else str(err)) from None
+
+
 def _simulate(model, alphas, policy_path, episodes, horizon, seed, lookahead) -> dict:
     import jax
     from avr.pomdp.policy import PolicyError, uncovered_x
     from avr.pomdp.simulate import simulate
+    _check_policy(model, alphas, policy_path)
     try:
         missing = uncovered_x(model, alphas)
         if missing:
@@ -260,25 +283,6 @@ def cmd_convert(args) -> int:
     return 0
 
 
-def cmd_demo(args) -> int:
-    """Solve the shipped Tiger problem, then simulate the policy (1000 x 100 steps)."""
-    path = example_path("tiger")
-    model, result, summary = _solve(path, args.timeout, 1e-3, 0, None, quiet=args.json)
-    sim = _simulate(model, result.alphas, path, 1000, 100, 0, False)
-    if args.json:
-        _emit_json({"solve": summary, "simulate": {k: sim[k] for k in
-                                                   ("mean", "ci_low", "ci_high", "episodes")}})
-    else:
-        print(_table([
-            ("problem", f"Tiger ({_describe(summary)}), shipped as {path.name}"),
-            ("value bounds at b0", f"{_fmt(summary['lower'])} .. {_fmt(summary['upper'])}"),
-            ("alpha vectors", str(summary["num_alpha"])),
-            ("solve time", f"{summary['time_s']:.2f} s"),
-            ("simulated return", f"{sim['mean']:.4g} (95% CI {sim['ci_low']:.4g} .. "
-                                 f"{sim['ci_high']:.4g}, 1000 x 100 steps)")]))
-    return 0
-
-
 # ----------------------------------------------------------------------------------------------
 # Parser and entry point.
 
@@ -319,10 +323,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("output", metavar="OUT")
     p.set_defaults(func=cmd_convert)
 
-    p = sub.add_parser("demo", help="solve the shipped Tiger problem and simulate the policy")
-    p.add_argument("--timeout", type=float, default=10.0, metavar="S", help="default 10")
-    p.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
-    p.set_defaults(func=cmd_demo)
     return parser
 
 

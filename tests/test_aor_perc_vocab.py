@@ -6,7 +6,7 @@ import pytest
 from avr.aor import objects, obsmodel, recognition, vocab_tree
 
 CLASSES = ("mug", "bottle", "handlebottle")
-SETTINGS = recognition.PerceptionSettings(width=96, height=72, noise=False)
+SETTINGS = recognition.PerceptionSettings(width=160, height=120, noise=False)
 TRAIN_GRID = recognition.ViewGrid.ring(90.0, (30.0, 60.0), radius=0.6, look_height=0.08)
 
 
@@ -17,7 +17,7 @@ def cache(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def rec(cache):
-    return recognition.build_recogniser(CLASSES, TRAIN_GRID, SETTINGS, branching=4, depth=3, seed=0,
+    return recognition.build_recogniser(CLASSES, TRAIN_GRID, SETTINGS, branching=6, depth=3, seed=0,
                                         cache_dir=cache, progress=False)
 
 
@@ -82,7 +82,8 @@ def test_rotated_object_ranks_the_right_hypothesis(rec):
     pose = recognition.ViewGrid((180.0,), (30.0,), 0.6, 0.08).poses()[0]
     ob = rec.observe(scene, pose, (0.0, 0.0), rng=0)
     h, dist = rec.rank(ob, az)
-    assert len(h) == 12 * len(CLASSES)
+    # the 90-degree training grid covers 4 yaws of each asymmetric class, all 12 of the bottle
+    assert len(h) == 4 + 12 + 4
     assert h[0] == objects.hypothesis_index(mug, 3) and dist[0] < 1e-6
     c, yaw_hat = rec.classify(ob, az)
     assert c == mug and np.isclose(yaw_hat, yaw)
@@ -98,7 +99,7 @@ def test_rotated_object_ranks_the_right_hypothesis(rec):
 def test_recogniser_cache_round_trip(rec, cache):
     files = sorted(cache.glob("vptree-*.npz"))
     assert len(files) == 1
-    again = recognition.build_recogniser(CLASSES, TRAIN_GRID, SETTINGS, branching=4, depth=3, seed=0,
+    again = recognition.build_recogniser(CLASSES, TRAIN_GRID, SETTINGS, branching=6, depth=3, seed=0,
                                          cache_dir=cache, progress=False)
     np.testing.assert_array_equal(again.doc_azimuth, rec.doc_azimuth)
     np.testing.assert_array_equal(again.vp_tree.tree.centroids, rec.vp_tree.tree.centroids)

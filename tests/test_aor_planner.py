@@ -144,8 +144,10 @@ TINY_OBS = np.array([[[0.5, 0.5], [0.5, 0.5]],
 TINY_MOVE = np.full((3, 3), 0.1)
 TINY_DECISION = np.array([[0.0, 2.0], [2.0, 0.0]])
 TINY_DISCOUNT = 0.99
-# Solver time per tiny model: enough to close the gap on this 2-hypothesis instance.
-TINY_SOLVE_S = 6.0
+# The solve stops once upper - lower <= TINY_PRECISION (a few rounds once compiled); the timeout
+# only guards a cold compilation cache on a loaded CPU (the first round runs after compiling).
+TINY_SOLVE_S = 120.0
+TINY_PRECISION = 5e-3
 # The solver's policy must match a depth-limited expectimax; 6 steps is beyond any optimal
 # episode here (each scan costs >= 0.1 and the error to remove is at most 1).
 EXPECTIMAX_DEPTH = 6
@@ -178,7 +180,7 @@ def _tiny_policy_cached(view_cost):
     view_cost = np.array(view_cost)
     model = task.build_momdp(TINY_OBS, TINY_MOVE, view_cost, TINY_DECISION, TINY_DISCOUNT,
                              initial_x=[1.0, 0.0, 0.0])
-    result = planner.solve_policy(model, timeout=TINY_SOLVE_S, precision=1e-4)
+    result = planner.solve_policy(model, timeout=TINY_SOLVE_S, precision=TINY_PRECISION)
     return model, result, planner.make_alpha_policy(result.alphas, TINY_OBS, TINY_MOVE, view_cost,
                                                     TINY_DECISION, TINY_DISCOUNT)
 
@@ -306,3 +308,174 @@ def test_episode_greedy_matches_numpy_loop():
         assert float(out["torque"][r]) == pytest.approx(energy, rel=F32_TOL)
         assert int(out["guess"][r]) == guess
         assert float(out["belief"][r]) == pytest.approx(b[0], abs=F32_TOL)
+
+
+# ---------------------------------------------------------------------------------------------
+# Cost terms assembled into the MOMDP.
+
+def test_view_costs_and_model_rewards_by_hand():
+    j_m = np.array([2.0, 4.0, 6.0])
+    j_e = np.array([100.0, 300.0, 200.0])
+    vc = task.view_costs(j_m, j_e, lambda_m=0.5, lambda_e=2.0, reference_j_m=4.0,
+                         reference_j_e=200.0)
+    np.testing.assert_allclose(vc, [0.5 * 0.5 + 2 * 0.5, 0.5 * 1 + 2 * 1.5, 0.5 * 1.5 + 2 * 1.0])
+    pos = np.array([[0.0, 0, 0], [0.3, 0.4, 0], [0, 0, 1.0]])
+    dist = task.viewpoint_distances(pos)
+    np.testing.assert_allclose(dist[0], [0, 0.5, 1.0])
+    np.testing.assert_allclose(dist, dist.T)
+    move = 0.05 + 0.5 * dist
+    decision = np.array([[0.0, 4.0], [4.0, 0.0]])
+    obs = np.full((3, 2, 2), 0.5)
+    model = task.build_momdp(obs, move, vc, decision, 0.95)
+    # Actions: move to v' (0..2), decide h (3, 4); x = 3 is "decided".
+    assert model.num_actions == 5 and model.num_x == 4 and model.num_y == 2
+    r = np.asarray(model.reward)
+    for x in range(3):
+        for v in range(3):
+            # R(x, y, move v') = -(move(x, v') + lambda1 J_M(v')/ref + lambda2 J_E(v')/ref), any y.
+            np.testing.assert_allclose(r[v, x], -(move[x, v] + vc[v]), rtol=1e-6)
+        np.testing.assert_allclose(r[3, x], [0.0, -4.0])
+        np.testing.assert_allclose(r[4, x], [-4.0, 0.0])
+    np.testing.assert_allclose(r[:, 3], 0.0)                    # absorbed: nothing more
+    nx = np.asarray(model.next_x)[..., 0]
+    assert (nx[:3, :3] == np.arange(3)[:, None, None]).all()    # move: x' = v'
+    assert (nx[3:] == 3).all() and (nx[:, 3] == 3).all()         # decide / absorbed -> decided
+    assert (np.asarray(model.next_y)[..., 0] == np.arange(2)).all()  # static hypothesis
+
+
+def test_experiment_planning_model_costs():
+    """experiments.aor assembles eq. 1's terms: NVP has no view terms, proposed the lambdas."""
+    from experiments import aor
+    from experiments.aor_config import Config, ProposedConfig
+    cfg = Config(classes=("mug", "bottle"), proposed=ProposedConfig(lambda_m=0.1, lambda_e=0.4))
+    j_m = np.array([10.0, 20.0, 30.0])
+    j_e = np.array([500.0, 1000.0, 3000.0])
+    pm = aor.PlanningModel(views=np.arange(3), obs_prob=np.full((3, 2, 2), 0.5),
+                           move_cost=np.zeros((3, 3)), decision=np.zeros((2, 2)), j_m=j_m,
+                           j_e=j_e, offset=np.zeros((3, 2, 3)), yaw_period=np.zeros(2))
+    np.testing.assert_allclose(aor.view_cost(cfg, pm, "nvp"), 0.0)
+    np.testing.assert_allclose(aor.view_cost(cfg, pm, "proposed"),
+                               0.1 * j_m / 20.0 + 0.4 * j_e / 1500.0)
+
+
+def test_mujoco_viewpoint_costs_consistent():
+    """The C MuJoCo viewpoint table: the IK pose is the requested one, J_E = ||qfrc_inverse||^2 at
+    rest (an independent MuJoCo route to g(q)), an out-of-reach pose is flagged unreachable."""
+    import mujoco
+    from experiments import aor
+    from avr.aor import geometry
+    from avr.robot import mjcf
+    eye = np.array([0.45, 0.1, 0.45])
+    target = np.array([0.55, 0.0, 0.0])
+    reachable = geometry.look_at(eye, target)
+    far = geometry.look_at(np.array([1.6, 0.0, 0.3]), np.array([2.0, 0.0, 0.0]))
+    t = aor._mujoco_viewpoint_costs("hand+camera", np.stack([reachable, far]))
+    assert list(t["reachable"]) == [True, False]
+    model = mujoco.MjModel.from_xml_string(mjcf.panda_mjcf("hand+camera"))
+    data = mujoco.MjData(model)
+    data.qpos[:] = t["q"][0]
+    mujoco.mj_forward(model, data)
+    site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "camera")
+    assert np.linalg.norm(data.site_xpos[site] - eye) < aor.IK_POS_TOL
+    axis = data.site_xmat[site].reshape(3, 3)[:, 2]               # optical axis (OpenCV z)
+    want = (target - eye) / np.linalg.norm(target - eye)
+    assert np.degrees(np.arccos(np.clip(axis @ want, -1, 1))) < 2.0
+    data.qacc[:] = 0.0
+    mujoco.mj_inverse(model, data)
+    assert t["j_e"][0] == pytest.approx(float(np.sum(data.qfrc_inverse ** 2)), rel=1e-6)
+    assert t["j_m"][0] > 0
+
+
+def test_log_so3_against_rodrigues():
+    from experiments import aor
+    rng = np.random.default_rng(4)
+    for angle in (0.0, 0.3, 2.0, np.pi - 1e-3, np.pi):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+        r = np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+        w = aor._log_so3(r)
+        if angle == np.pi:     # +-axis are the same rotation
+            w = w if w @ axis > 0 else -w
+        np.testing.assert_allclose(w, angle * axis, atol=1e-5)
+
+
+# ---------------------------------------------------------------------------------------------
+# Baselines as defined.
+
+def test_random_and_static_baselines():
+    import jax
+    import jax.numpy as jnp
+    from avr.aor import baselines
+    hyp_class = jnp.array([0, 0, 1])
+    params = baselines.RandomParams(hyp_class=hyp_class, num_views=4, num_classes=2,
+                                    stop_belief=0.9, max_steps=5)
+    flat = jnp.array([0.3, 0.3, 0.4])
+    picks = [int(baselines.random_choose(params, 2, flat, k, 1))
+             for k in jax.random.split(jax.random.PRNGKey(0), 200)]
+    assert 2 not in picks and set(picks) == {0, 1, 3}          # uniform over the other views
+    counts = np.bincount(picks, minlength=4)[[0, 1, 3]]
+    assert counts.min() > 40                                    # 200 draws, 66.7 expected each
+    # Stops (action V) once a class marginal reaches stop_belief: 0.45 + 0.46 = 0.91 for class 0.
+    assert int(baselines.random_choose(params, 2, jnp.array([0.45, 0.46, 0.09]),
+                                       jax.random.PRNGKey(1), 1)) == 4
+    # ... or after max_steps scans.
+    assert int(baselines.random_choose(params, 2, flat, jax.random.PRNGKey(1), 5)) == 4
+    assert int(baselines.random_choose(params, 2, flat, jax.random.PRNGKey(1), 4)) != 4
+    static = baselines.StaticParams(num_views=4)
+    assert int(baselines.static_choose(static, 1, flat, jax.random.PRNGKey(0), 1)) == 4
+
+
+def test_static_episode_is_one_scan():
+    import jax
+    import jax.numpy as jnp
+    from avr.aor import baselines, evaluate
+    obs_prob = TINY_OBS
+    test_obs = np.array([[1, 1], [0, 0], [0, 0]])
+    tables = _tables(obs_prob, TINY_DECISION, test_obs, np.array([10.0, 20.0, 40.0]), horizon=4)
+    out = evaluate.run_batch_jit(baselines.static_choose, baselines.StaticParams(num_views=3),
+                                 tables, jax.random.split(jax.random.PRNGKey(0), 3),
+                                 jnp.array([0, 1, 2]), jnp.zeros((3, 3), jnp.int32))
+    np.testing.assert_array_equal(np.asarray(out["steps"]), [1, 1, 1])
+    np.testing.assert_allclose(np.asarray(out["torque"]), [10.0, 20.0, 40.0])
+    # From v1 (o = 0, p = 0.999) it answers hypothesis 0; v0's 50/50 evidence leaves 0.5.
+    assert float(out["belief"][1]) == pytest.approx(0.999, abs=F32_TOL)
+    assert float(out["belief"][0]) == pytest.approx(0.5, abs=F32_TOL)
+
+
+def test_summary_and_comparison():
+    from avr.aor import evaluate
+    from experiments import aor
+    m = dict(belief=np.array([0.9, 0.7]), steps=np.array([2, 4]), torque=np.array([100.0, 300.0]),
+             correct=np.array([True, False]), e_loc_cm=np.array([3.0, 4.0]),
+             e_ori_deg=np.array([np.nan, np.nan]))
+    s = evaluate.summarise(m)
+    assert s["belief"] == pytest.approx(0.8) and s["steps"] == 3 and s["torque"] == 200
+    assert s["accuracy"] == 0.5 and s["e_loc_cm"] == pytest.approx(np.sqrt(12.5))
+    assert np.isnan(s["e_ori_deg"])
+    summary = {"mug": {"proposed": dict(torque=70.0, accuracy=1.0),
+                       "nvp": dict(torque=100.0, accuracy=1.0)},
+               "bottle": {"proposed": dict(torque=90.0, accuracy=0.8),
+                          "nvp": dict(torque=100.0, accuracy=0.6)}}
+    c = aor.comparison(summary)
+    assert c["saving"] == pytest.approx(0.2) and c["accuracy_proposed"] == pytest.approx(0.9)
+    assert not c["goal_met"]
+    assert c["per_object"]["mug"]["saving"] == pytest.approx(0.3)
+
+
+def test_config_errors_name_the_key(tmp_path):
+    from experiments.aor_config import ConfigError, load_config
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("eval:\n  runz: 5\n")
+    with pytest.raises(ConfigError, match=r"bad.yaml: unknown key 'eval.runz'"):
+        load_config(bad)
+    bad.write_text("classes: [mug, spaceship]\n")
+    with pytest.raises(ConfigError, match="spaceship"):
+        load_config(bad)
+    bad.write_text("cost:\n  wrong_class: 2.0\n")
+    with pytest.raises(ConfigError, match="cost.wrong_class"):
+        load_config(bad)
+    good = tmp_path / "good.yaml"
+    good.write_text("classes: [mug, bottle]\neval:\n  targets: [mug]\n")
+    cfg = load_config(good, ["eval.runs=7"])
+    assert cfg.classes == ("mug", "bottle") and cfg.eval.runs == 7

@@ -159,6 +159,79 @@ def test_malformed_file_error_names_file_and_line(io, tmp_path):
     assert done.stdout.strip() == ""
 
 
+def _edit(text, old, new):
+    assert old in text, old
+    return text.replace(old, new, 1)
+
+
+# (file name, content from TINY_TIGER, line the error must name, fragment of the message).
+# Line numbers count from 1 in TINY_TIGER: line 14 is "O: listen", 15-16 its matrix; errors of a
+# whole matrix (its sum, its length, a value out of range) name the statement's line.
+MALFORMED_MODELS = [
+    ("badnum.pomdp", lambda t: _edit(t, "0.85 0.15", "0.85 0.1x"), 15, "'0.1x'"),
+    ("badname.pomdp", lambda t: _edit(t, "R: open-left : tiger-left", "R: open-left : tiger-up"),
+     23, "'tiger-up'"),
+    ("badsum.pomdp", lambda t: _edit(t, "0.85 0.15", "0.85 0.25"), 14, "sums to 1.1"),
+    ("badaction.pomdp", lambda t: _edit(t, "T: open-right\n", "T: open-middle\n"), 11,
+     "'open-middle'"),
+    ("truncated.pomdp", lambda t: t[:t.index("0.15 0.85")] + "0.15", 14, "expected 4 numbers"),
+    ("negative.pomdp", lambda t: _edit(t, "0.15 0.85", "-0.15 1.15"), 14, "-0.15"),
+    ("broken.pomdpx", lambda t: '<?xml version="1.0"?>\n<pomdpx version="0.1">\n'
+                                "<Discount>0.95</Discount>\n<Variable>\n</pomdpx>\n", 5,
+     "broken XML"),
+]
+
+
+@pytest.mark.parametrize("name, make, line, fragment", MALFORMED_MODELS,
+                         ids=[m[0] for m in MALFORMED_MODELS])
+def test_malformed_models_give_file_line_errors(io, capsys, tmp_path, name, make, line, fragment):
+    bad = tmp_path / name
+    bad.write_text(make(TINY_TIGER))
+    for argv in (["solve", bad, "--json"], ["convert", bad, tmp_path / "out.pomdpx"]):
+        code, out, err = run_main(capsys, *argv)
+        assert_one_line_error(code, err, f"{bad}:{line}:", fragment)
+        assert out == ""
+    assert not (tmp_path / "out.pomdpx").exists()
+
+
+MALFORMED_POLICIES = [
+    ("badnum.policy", _edit(ALWAYS_LISTEN_POLICY, "-20 -20 ", "-20 -2o "), 4, "'-2o'"),
+    ("truncated.policy", ALWAYS_LISTEN_POLICY[:ALWAYS_LISTEN_POLICY.index("</Vector>")], 4,
+     "broken XML"),
+    ("badaction.policy", _edit(ALWAYS_LISTEN_POLICY, 'action="0"', 'action="5"'), 4,
+     "action 5, outside [0, 3)"),
+    ("badlength.policy", _edit(_edit(ALWAYS_LISTEN_POLICY, 'vectorLength="2"', 'vectorLength="3"'),
+                               "-20 -20 ", "-20 -20 -20 "), 3, "length 3 but the model has 2"),
+]
+
+
+@pytest.mark.parametrize("name, text, line, fragment", MALFORMED_POLICIES,
+                         ids=[m[0] for m in MALFORMED_POLICIES])
+def test_malformed_policies_give_file_line_errors(io, capsys, tiger_file, tmp_path, name, text,
+                                                  line, fragment):
+    bad = tmp_path / name
+    bad.write_text(text)
+    code, out, err = run_main(capsys, "simulate", tiger_file, bad, "--json")
+    assert_one_line_error(code, err, f"{bad}:{line}:", fragment)
+    assert out == ""
+
+
+def test_wrong_extension_and_missing_files(io, capsys, tiger_file, tmp_path):
+    wrong = tmp_path / "tiger.txt"
+    wrong.write_text(TINY_TIGER)
+    assert_one_line_error(*run_main(capsys, "solve", wrong)[::2], str(wrong), "'.txt'")
+    assert_one_line_error(*run_main(capsys, "convert", tiger_file, tmp_path / "o.yaml")[::2],
+                          "o.yaml", "'.yaml'")
+    assert not (tmp_path / "o.yaml").exists()
+    missing = tmp_path / "none.policy"
+    assert_one_line_error(*run_main(capsys, "simulate", tiger_file, missing)[::2], str(missing),
+                          "no such file")
+    assert_one_line_error(*run_main(capsys, "solve", tmp_path)[::2], str(tmp_path), "not a file")
+    # A model file given as the policy: reported as the policy's fault, with its line.
+    assert_one_line_error(*run_main(capsys, "simulate", tiger_file, tiger_file)[::2],
+                          f"{tiger_file}:1:", "broken XML")
+
+
 def test_solve_json_contract_and_policy_roundtrip(solver, io, capsys, tiger_file, tmp_path):
     policy = tmp_path / "tiger.policy"
     code, out, err = run_main(capsys, "solve", tiger_file, "--timeout", "20", "--json",

@@ -29,8 +29,17 @@ def write(tmp_path, name, text):
     return str(path)
 
 
-def dense_obs(model):
-    return np.asarray(to_flat(model).observation, np.float64)
+def transition_coo(flat):
+    """Sparse transition of a flat model as sorted keys (a, s, s') and summed probabilities
+    (no dense [A, S, S]: RockSample_7_8 would need 17 GB)."""
+    p = np.asarray(flat.next_prob, np.float64)
+    a, s, k = p.shape
+    ai = np.broadcast_to(np.arange(a)[:, None, None], p.shape)
+    si = np.broadcast_to(np.arange(s)[None, :, None], p.shape)
+    key = (ai * s + si) * s + np.asarray(flat.next_state)
+    live = p > 0
+    uk, inv = np.unique(key[live], return_inverse=True)
+    return uk, np.bincount(inv, weights=p[live])
 
 
 def assert_same_flat(a, b, tol=F32):
@@ -39,7 +48,10 @@ def assert_same_flat(a, b, tol=F32):
     assert fa.num_states == fb.num_states
     assert fa.num_actions == fb.num_actions
     assert fa.num_observations == fb.num_observations
-    np.testing.assert_allclose(dense_transition(fa), dense_transition(fb), atol=tol, rtol=0)
+    ka, pa = transition_coo(fa)
+    kb, pb = transition_coo(fb)
+    np.testing.assert_array_equal(ka, kb)
+    np.testing.assert_allclose(pa, pb, atol=tol, rtol=0)
     np.testing.assert_allclose(fa.observation, fb.observation, atol=tol, rtol=0)
     np.testing.assert_allclose(fa.reward, fb.reward, atol=1e-5, rtol=1e-6)
     np.testing.assert_allclose(fa.initial_belief, fb.initial_belief, atol=tol, rtol=0)
@@ -53,6 +65,11 @@ def assert_same_momdp(a, b, tol=F32):
     np.testing.assert_allclose(a.initial_y[a.initial_x > 0], b.initial_y[b.initial_x > 0],
                                atol=tol, rtol=0)
     assert_same_flat(a, b, tol)
+
+
+def line_of(text, needle):
+    """1-based line of the first occurrence of needle in text."""
+    return text[:text.index(needle)].count("\n") + 1
 
 
 def expect_error(path, line, fragment, reader=load_model):
@@ -223,11 +240,11 @@ def test_full_reward_tensor_matches_bruteforce(tmp_path):
     Ob = rng.dirichlet(np.ones(O), size=(A, S))
     R = rng.normal(size=(A, S, S, O)).round(3)
     lines = [f"discount: 0.9\nstates: {S}\nactions: {A}\nobservations: {O}"]
-    lines += [f"T: {a} : {s} : {t} {T[a, s, t]!r}" for a in range(A) for s in range(S)
+    lines += [f"T: {a} : {s} : {t} {float(T[a, s, t])!r}" for a in range(A) for s in range(S)
               for t in range(S)]
-    lines += [f"O: {a} : {t} : {o} {Ob[a, t, o]!r}" for a in range(A) for t in range(S)
+    lines += [f"O: {a} : {t} : {o} {float(Ob[a, t, o])!r}" for a in range(A) for t in range(S)
               for o in range(O)]
-    lines += [f"R: {a} : {s} : {t} : {o} {R[a, s, t, o]!r}" for a in range(A) for s in range(S)
+    lines += [f"R: {a} : {s} : {t} : {o} {float(R[a, s, t, o])!r}" for a in range(A) for s in range(S)
               for t in range(S) for o in range(O)]
     m = read_pomdp(write(tmp_path, "r.pomdp", "\n".join(lines) + "\n"))
     want = np.zeros((A, S))
@@ -262,17 +279,15 @@ identity
 R: * : * : * : * 5
 R: 0 : * : * : * 1
 """
-    m = read_pomdp(write(tmp_path, "o.pomdp", text))
+    # O: 0 : * : 0 0.3 overrides (0, s'=1, o=0) = 1.0 with 0.3 but leaves (0, 1, 1) = 0.0, so
+    # that row sums to 0.3: the error names the row's last writer, line 13.
+    path = write(tmp_path, "o.pomdp", text)
+    expect_error(path, 13, "sums to 0.3", read_pomdp)
+    fixed = text.replace("O: 0 : 0 : 1 0.7\n", "O: 0 : 0 : 1 0.7\nO: 0 : 1 : 1 0.7\n")
+    m = read_pomdp(write(tmp_path, "o2.pomdp", fixed))
     t = dense_transition(m)
     np.testing.assert_allclose(t[0], 0.5)
     np.testing.assert_allclose(t[1], [[0.25, 0.75], [0.25, 0.75]])
-    # O: 0 : * : 0 0.3 overrides (0, 1, 0) = 1.0 -> 0.3 but leaves (0, 1, 1) = 0.0, so the row
-    # (0, s'=1) sums to 0.3: an error, unless fixed later. Here (0, 0) = [0.3, 0.7] is fine.
-    # The reader must point at the broken row's last writer.
-    path = write(tmp_path, "o.pomdp", text)
-    expect_error(path, 14, "sums to 0.3", read_pomdp)
-    fixed = text.replace("O: 0 : 0 : 1 0.7\n", "O: 0 : 0 : 1 0.7\nO: 0 : 1 : 1 0.7\n")
-    m = read_pomdp(write(tmp_path, "o2.pomdp", fixed))
     np.testing.assert_allclose(m.observation[0], [[0.3, 0.7], [0.3, 0.7]], atol=1e-7)
     np.testing.assert_allclose(m.observation[1], np.eye(2))
     np.testing.assert_allclose(m.reward, [[1, 1], [5, 5]])
@@ -507,7 +522,7 @@ def test_writer_from_constructed_momdp_with_stochastic_x_and_y_given_x(tmp_path)
 def test_error_bad_number(tmp_path):
     path = write(tmp_path, "bad.pomdp", TIGER.replace("0.85 0.15\n0.15 0.85",
                                                       "0.85 0.15\n0.15 0.8x5"))
-    expect_error(path, 20, "'0.8x5' is not a number")
+    expect_error(path, line_of(TIGER, "0.15 0.85"), "'0.8x5' is not a number")
     lines = COUNTS_WILDCARDS_COST.replace("T: 1 : 2 : 0 0.4", "T: 1 : 2 : 0 0,4")
     expect_error(write(tmp_path, "bad2.pomdp", lines), 12, "'0,4' is not a number")
 
@@ -515,9 +530,9 @@ def test_error_bad_number(tmp_path):
 def test_error_unknown_names_and_out_of_range(tmp_path):
     path = write(tmp_path, "u.pomdp", TIGER.replace("R:open-left : tiger-right",
                                                     "R:open-left : tiger-middle"))
-    expect_error(path, 28, "unknown state 'tiger-middle'")
+    expect_error(path, line_of(TIGER, "R:open-left : tiger-right"), "unknown state 'tiger-middle'")
     path = write(tmp_path, "u2.pomdp", TIGER.replace("T: open-right", "T: open-up"))
-    expect_error(path, 14, "unknown action 'open-up'")
+    expect_error(path, line_of(TIGER, "T: open-right"), "unknown action 'open-up'")
     path = write(tmp_path, "u3.pomdp", COUNTS_WILDCARDS_COST.replace("T: 1 : 2 : 2 0.6",
                                                                      "T: 1 : 3 : 2 0.6"))
     expect_error(path, 13, "state number 3 out of range [0, 3)")
@@ -528,16 +543,17 @@ def test_error_rows_not_summing_to_one(tmp_path):
                                                                     "T: 1 : 2 : 2 0.5"))
     expect_error(path, 13, "sums to 0.9")
     path = write(tmp_path, "r2.pomdp", TIGER.replace("0.15 0.85\n", "0.15 0.95\n"))
-    expect_error(path, 18, "sums to 1.1")
+    expect_error(path, line_of(TIGER, "O:listen"), "sums to 1.1")   # the statement's line
     path = write(tmp_path, "r3.pomdp", TIGER.replace("T:listen\nidentity", "T:listen\n"
                                                      "0.5 0.4\n0.0 1.0"))
-    expect_error(path, 8, "sums to 0.9")
+    expect_error(path, line_of(TIGER, "T:listen"), "sums to 0.9")
 
 
 def test_error_truncated_files(tmp_path):
     # cut inside the O: listen matrix
     text = TIGER[:TIGER.index("0.15 0.85")]
-    expect_error(write(tmp_path, "t.pomdp", text), 18, "expected 4 numbers, got 2")
+    expect_error(write(tmp_path, "t.pomdp", text), line_of(TIGER, "O:listen"),
+                 "expected 4 numbers, got 2")
     # cut after the transitions: no O: rows for states that transitions reach
     text = TIGER[:TIGER.index("O:listen")]
     n_lines = text.count("\n")
@@ -556,8 +572,6 @@ def test_error_pomdpx_broken_xml(tmp_path):
 
 
 def test_error_pomdpx_content(tmp_path):
-    def line_of(text, needle):
-        return text[:text.index(needle)].count("\n") + 1
     bad = FACTORED.replace("<Instance>move c -</Instance>", "<Instance>move d -</Instance>")
     expect_error(write(tmp_path, "u.pomdpx", bad), line_of(bad, "move d -"),
                  "'d' is not a value of h0")

@@ -1,5 +1,6 @@
 """Monte-Carlo rollouts vs closed forms and exact policy evaluation by enumeration (NumPy)."""
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -116,7 +117,48 @@ def exact_return(model, act, horizon):
                for x in range(m.num_x) for y in range(m.num_y) if m.initial_x[x] * m.initial_y[x, y] > 0)
 
 
+def np_rollout_same_keys(model, act, key, horizon):
+    """One episode as a plain Python loop, drawing every random choice with the same JAX keys
+    and logits as avr.pomdp.simulate (so the two must agree episode by episode); the policy,
+    the filter, the reward bookkeeping and the discounting are NumPy (float64)."""
+    m = as_momdp(model)
+    draw = lambda k, p: int(jax.random.categorical(k, jnp.log(jnp.asarray(p, jnp.float32))))
+    key_init, key_run = jax.random.split(key)
+    key_x, key_y = jax.random.split(key_init)
+    x = draw(key_x, m.initial_x)
+    y = draw(key_y, m.initial_y[x])
+    belief = np.asarray(m.initial_y[x], np.float64)
+    total, weight = 0.0, 1.0
+    for t in range(horizon):
+        key_next, key_obs = jax.random.split(jax.random.fold_in(key_run, t))
+        a = act(x, belief)
+        total += weight * float(m.reward[a, x, y])
+        slot = draw(key_next, m.next_prob[a, x, y])
+        x2, y2 = int(m.next_x[a, x, y, slot]), int(m.next_y[a, x, y, slot])
+        o = draw(key_obs, m.observation[a, x2, y2])
+        belief = np_filter(m, x, belief, a, x2, o)
+        x, y, weight = x2, y2, weight * m.discount
+    return total
+
+
 # ---- tests ----------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("problem, lookahead", [("tiger", False), ("momdp", True)])
+def test_rollouts_equal_numpy_loop_with_same_keys(problem, lookahead):
+    if problem == "tiger":
+        model, alphas = tiger(), tiger_threshold_policy()
+    else:
+        model, alphas = tiny_momdp()
+    m = as_momdp(model)
+    act = np_lookahead(m, alphas) if lookahead else np_greedy(m, alphas)
+    key, episodes, horizon = jax.random.PRNGKey(21), 12, 9
+    returns = episode_returns(model, alphas, key, episodes=episodes, horizon=horizon,
+                              lookahead=lookahead)
+    keys = jax.random.split(key, episodes)
+    ref = np.array([np_rollout_same_keys(model, act, keys[i], horizon) for i in range(episodes)])
+    assert len(np.unique(np.round(ref, 6))) > 3          # the episodes really differ
+    np.testing.assert_allclose(returns, ref, rtol=1e-5, atol=1e-3)
+
 
 def test_always_listen_tiger_matches_closed_form():
     listen = AlphaVectors(values=np.full((1, 2), -1 / (1 - GAMMA), np.float32),

@@ -31,6 +31,10 @@ Array = jax.Array
 BOUND_ITER_RTOL = 1e-6
 # Safety cap on those iterations (discount 0.95 needs ~300 to reach BOUND_ITER_RTOL).
 BOUND_MAX_ITERS = 5000
+# Flat problems (X = 1) with A * Y * Y at most this also keep a dense transition tensor: a backup
+# is then two [A, Y, Y] contractions instead of a scatter over the padded successor slots
+# (Hallway pads its rows to K = 56 slots because of one reset row; dense is ~20x cheaper there).
+DENSE_MAX = 1 << 22
 
 
 @struct.dataclass
@@ -46,9 +50,12 @@ class Prepared:
     group: Array        # [A, X, Y, K] int32  slot's group (same x') within its row, for FIB
     initial_x: Array    # [X] f32
     initial_y: Array    # [X, Y] f32
+    dense_t: Array      # [A, Y, Y'] f32 dense transition when `dense` (X = 1), else [1, 1, 1]
+    dense_o: Array      # [A, Y', O] f32 observation p(o | a, y') when `dense`, else [1, 1, 1]
     discount: float = struct.field(pytree_node=False)
     num_groups: int = struct.field(pytree_node=False)      # G: most distinct x' in one row
     singleton_groups: bool = struct.field(pytree_node=False)  # every live group has one slot
+    dense: bool = struct.field(pytree_node=False)  # flat and small: backups use dense matmuls
 
     @property
     def shape(self):
@@ -90,14 +97,24 @@ def prepare(model) -> Prepared:
     num_groups = max(int(first.sum(-1).max(initial=1)), 1)
     singleton = bool((same.sum(-1) <= 1).all())
     prob_obs = p[..., None] * obs[np.arange(a_n)[:, None, None, None], nx, ny]  # [A,X,Y,K,O]
+    dense = x_n == 1 and a_n * y_n * y_n <= DENSE_MAX
+    if dense:
+        dense_t = np.zeros((a_n, y_n, y_n), np.float32)
+        ai = np.broadcast_to(np.arange(a_n)[:, None, None], (a_n, y_n, k_n))
+        yi = np.broadcast_to(np.arange(y_n)[None, :, None], (a_n, y_n, k_n))
+        np.add.at(dense_t, (ai, yi, ny[:, 0]), p[:, 0])
+        dense_o = obs[:, 0]
+    else:
+        dense_t = dense_o = np.zeros((1, 1, 1), np.float32)
     return Prepared(
         next_x=jnp.asarray(nx, jnp.int32), next_y=jnp.asarray(ny, jnp.int32),
         next_prob=jnp.asarray(p), prob_obs=jnp.asarray(prob_obs, jnp.float32),
         reward=jnp.asarray(m.reward, jnp.float32), branch=jnp.asarray(branch),
         succ=jnp.asarray(succ), group=jnp.asarray(group),
         initial_x=jnp.asarray(m.initial_x, jnp.float32),
-        initial_y=jnp.asarray(m.initial_y, jnp.float32), discount=float(m.discount),
-        num_groups=num_groups, singleton_groups=singleton)
+        initial_y=jnp.asarray(m.initial_y, jnp.float32), dense_t=jnp.asarray(dense_t),
+        dense_o=jnp.asarray(dense_o), discount=float(m.discount),
+        num_groups=num_groups, singleton_groups=singleton, dense=dense)
 
 
 def _value_scale(pm: Prepared) -> Array:

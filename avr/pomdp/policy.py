@@ -40,7 +40,16 @@ Array = jax.Array
 
 
 class PolicyError(ValueError):
-    """Alpha vectors do not fit a model (wrong vector length, owner x out of range)."""
+    """Alpha vectors do not fit a model (wrong vector length, owner x out of range).
+
+    `str(err)` is "SOURCE: DETAIL"; `detail` is the message alone and `vector` the index of the
+    offending vector (None when the whole set is at fault), so a caller holding the file can
+    point at its line.
+    """
+
+    def __init__(self, source: str, detail: str, vector: Optional[int] = None):
+        self.source, self.detail, self.vector = source, detail, vector
+        super().__init__(f"{source}: {detail}" if source else detail)
 
 
 @struct.dataclass
@@ -91,27 +100,28 @@ def check_alphas(model, alphas: AlphaVectors, source: str = "policy") -> None:
     owner = np.asarray(alphas.x)
     action = np.asarray(alphas.action)
     if values.ndim != 2 or values.shape[0] == 0:
-        raise PolicyError(f"{source}: expected a non-empty [N, Y] set of alpha vectors, "
-                          f"got shape {values.shape}")
+        raise PolicyError(source, f"expected a non-empty [N, Y] set of alpha vectors, "
+                                  f"got shape {values.shape}")
     if values.shape[1] != num_y:
         kind = "hidden states y" if isinstance(model, MOMDP) and num_x > 1 else "states"
-        raise PolicyError(f"{source}: alpha vectors have length {values.shape[1]} but the model has "
-                          f"{num_y} {kind}")
+        raise PolicyError(source, f"alpha vectors have length {values.shape[1]} but the model has "
+                                  f"{num_y} {kind}")
     if owner.shape != (values.shape[0],) or action.shape != (values.shape[0],):
-        raise PolicyError(f"{source}: action {action.shape} and x {owner.shape} must be "
-                          f"[N={values.shape[0]}]")
+        raise PolicyError(source, f"action {action.shape} and x {owner.shape} must be "
+                                  f"[N={values.shape[0]}]")
     bad = (owner < 0) | (owner >= num_x)
     if bad.any():
         i = int(np.argmax(bad))
-        raise PolicyError(f"{source}: vector {i} has obsValue {int(owner[i])}, outside [0, {num_x})")
+        raise PolicyError(source, f"vector {i} has obsValue {int(owner[i])}, outside [0, {num_x})",
+                          vector=i)
     bad = (action < 0) | (action >= model.num_actions)
     if bad.any():
         i = int(np.argmax(bad))
-        raise PolicyError(f"{source}: vector {i} has action {int(action[i])}, outside "
-                          f"[0, {model.num_actions})")
+        raise PolicyError(source, f"vector {i} has action {int(action[i])}, outside "
+                                  f"[0, {model.num_actions})", vector=i)
     if not np.isfinite(values).all():
         i = int(np.argwhere(~np.isfinite(values))[0, 0])
-        raise PolicyError(f"{source}: vector {i} has a non-finite entry")
+        raise PolicyError(source, f"vector {i} has a non-finite entry", vector=i)
 
 
 def _num_xy(model):

@@ -47,6 +47,8 @@ IMPROVE_RTOL = 1e-8
 INIT_VECTORS = 256
 INIT_POINTS = 256
 INIT_OWNER = 32
+# Rows per step of the chunked loops over stored vectors / points (capacities are multiples).
+CHUNK = 32
 FILL_RATIO = 0.75
 
 
@@ -82,100 +84,134 @@ class SolveResult:
 
 
 # ----------------------------------------------------------------------------------------------
-# The backup kernel at one belief point.
+# Bound evaluation over the used part of the buffers, in chunks of CHUNK rows: the cost follows
+# the number of stored vectors / points, not the buffer capacity, so buffers can be allocated
+# generously (no recompilation while they fill).
 
-def _owner_block(st: Bounds, owners: Array, single_x: bool):
-    """Vectors of the given owners. owners [J] -> values [J, C, Y], mask [J, C], index [J, C]."""
-    if single_x:   # X == 1: every vector is owned by x = 0, no gather needed
-        n = st.lv.shape[0]
-        idx = jnp.broadcast_to(jnp.arange(n), (owners.shape[0], n))
-        mask = idx < st.ln
-        return st.lv[None], mask, idx
-    idx = st.lidx[owners]                                                   # [J, C]
-    mask = jnp.arange(idx.shape[1])[None] < st.lcnt[owners][:, None]
-    return st.lv[idx], mask, idx
-
-
-def _point_block(st: Bounds, owners: Array, single_x: bool):
-    """Upper-bound points of the given owners -> beliefs [J, P, Y], value, corner, mask [J, P]."""
+def _owner_rows(idx_table: Array, cnt: Array, owners: Array, total: Array, single_x: bool):
+    """Row positions of the owners' items. -> idx [J, C'] int32, count [J] int32."""
     if single_x:
-        m = st.pb.shape[0]
-        mask = jnp.broadcast_to(jnp.arange(m) < st.pn, (owners.shape[0], m))
-        return st.pb[None], st.pv[None], st.pc[None], mask
-    idx = st.pidx[owners]
-    mask = jnp.arange(idx.shape[1])[None] < st.pcnt[owners][:, None]
-    return st.pb[idx], st.pv[idx], st.pc[idx], mask
+        return None, jnp.broadcast_to(total, owners.shape)
+    return idx_table[owners], cnt[owners]
 
 
-def _sawtooth(corner, points, pval, pcorner, mask, beliefs):
-    """Sawtooth UB for many unnormalised beliefs of one owner.
+def _chunk_ids(idx, start, size):
+    """Buffer rows start .. start + CHUNK - 1 of each owner -> [J, CHUNK] (or [CHUNK] flat)."""
+    if idx is None:
+        return start + jnp.arange(CHUNK)
+    return jax.lax.dynamic_slice_in_dim(idx, start, CHUNK, axis=1)
 
-    corner [Y], points [P, Y], pval/pcorner/mask [P], beliefs [R, Y] -> [R].
+
+def _lower_best(st: Bounds, owners: Array, rows: Array, single_x: bool):
+    """Best lower-bound vector of owner j for each row. owners [J], rows [J, R, Y] (unnormalised)
+    -> value [J, R] (-inf if the owner has no vector), index [J, R] into st.lv."""
+    idx, cnt = _owner_rows(st.lidx, st.lcnt, owners, st.ln, single_x)
+    n_chunks = (jnp.max(cnt) + CHUNK - 1) // CHUNK
+    j_n, r_n, _ = rows.shape
+
+    def body(i, carry):
+        best, arg = carry
+        start = i * CHUNK
+        pos = jnp.arange(CHUNK) + start
+        ids = _chunk_ids(idx, start, CHUNK)
+        if single_x:
+            vals = jax.lax.dynamic_slice_in_dim(st.lv, start, CHUNK, axis=0)     # [CH, Y]
+            s = jnp.einsum("jry,cy->jrc", rows, vals)
+            ids = jnp.broadcast_to(ids, (j_n, CHUNK))
+        else:
+            s = jnp.einsum("jry,jcy->jrc", rows, st.lv[ids])                   # [J, R, CH]
+        s = jnp.where((pos[None] < cnt[:, None])[:, None, :], s, -jnp.inf)
+        k = jnp.argmax(s, axis=-1)                                             # [J, R]
+        m = jnp.take_along_axis(s, k[..., None], -1)[..., 0]
+        upd = m > best
+        return jnp.where(upd, m, best), jnp.where(upd, jnp.take_along_axis(ids, k, -1), arg)
+
+    init = (jnp.full((j_n, r_n), -jnp.inf, rows.dtype), jnp.zeros((j_n, r_n), jnp.int32))
+    return jax.lax.fori_loop(0, n_chunks, body, init)
+
+
+def _upper_saw(st: Bounds, owners: Array, rows: Array, single_x: bool):
+    """Sawtooth upper bound (Hauskrecht 2000) of owner j at each unnormalised row.
+
+    owners [J], rows [J, R, Y] -> [J, R]. Homogeneous of degree 1 in the row:
+    UB(b) = b . corner + min(0, min_i phi_i (v_i - p_i . corner)), phi_i = min_{p_i(y) > 0} b(y) / p_i(y).
     """
-    base = beliefs @ corner
-    safe = jnp.where(points > 0, points, 1.0)
-    ratio = jnp.min(jnp.where(points[None] > 0, beliefs[:, None, :] / safe[None], jnp.inf),
-                    axis=-1)                                                # [R, P]
-    gain = jnp.where(mask[None], ratio * (pval - pcorner)[None], 0.0)
-    return base + jnp.minimum(0.0, jnp.min(gain, axis=-1))
+    idx, cnt = _owner_rows(st.pidx, st.pcnt, owners, st.pn, single_x)
+    n_chunks = (jnp.max(cnt) + CHUNK - 1) // CHUNK
+    corner = st.corner[owners]                                                 # [J, Y]
+    base = jnp.einsum("jry,jy->jr", rows, corner)
 
+    def body(i, low):
+        start = i * CHUNK
+        pos = jnp.arange(CHUNK) + start
+        if single_x:
+            pts = jax.lax.dynamic_slice_in_dim(st.pb, start, CHUNK, axis=0)[None]     # [1, CH, Y]
+            gain_c = jax.lax.dynamic_slice_in_dim(st.pv - st.pc, start, CHUNK)[None]  # [1, CH]
+        else:
+            ids = _chunk_ids(idx, start, CHUNK)
+            pts, gain_c = st.pb[ids], (st.pv - st.pc)[ids]                     # [J, CH, Y], [J, CH]
+        # 1 / p(y), and a huge finite value where p(y) = 0 (b(y) * inf would give 0 * inf = nan
+        # at b(y) = 0; a finite stand-in can only make phi smaller, i.e. the bound looser).
+        inv = jnp.where(pts > 0, 1.0 / jnp.where(pts > 0, pts, 1.0), 1e30)    # [J, CH, Y]
+        ratio = jnp.min(rows[:, :, None, :] * inv[:, None], axis=-1)          # [J, R, CH]
+        ok = (pos[None] < cnt[:, None])[:, None, :]
+        gain = jnp.where(ok, ratio * gain_c[:, None, :], 0.0)
+        return jnp.minimum(low, jnp.min(gain, axis=-1))
+
+    low = jax.lax.fori_loop(0, n_chunks, body, jnp.zeros(base.shape, rows.dtype))
+    return base + low
+
+
+# ----------------------------------------------------------------------------------------------
+# The backup kernel at one belief point.
 
 def _backup_point(pm: Prepared, st: Bounds, x: Array, belief: Array, single_x: bool):
     """Bellman backup of both bounds at (x, belief [Y]); also the successor data for sampling."""
     a_n, _, y_n, k_n, o_n, j_n = pm.shape
     gamma = pm.discount
     owners = pm.succ[x]                                                     # [J]
-    po = pm.prob_obs[:, x]                                                  # [A, Y, K, O]
-    br = pm.branch[:, x]                                                    # [A, Y, K]
-    ny = pm.next_y[:, x]                                                    # [A, Y, K]
     a_ix = jnp.arange(a_n)[:, None, None, None]
     o_ix = jnp.arange(o_n)[None, None, None, :]
-    # Unnormalised successor beliefs tau[j, a, o, y'] = p(x'_j, o, y' | x, b, a).
-    w = belief[None, :, None, None] * po                                    # [A, Y, K, O]
-    flat = ((br[..., None] * a_n + a_ix) * o_n + o_ix) * y_n + ny[..., None]
-    tau = jnp.zeros(j_n * a_n * o_n * y_n, belief.dtype).at[flat.reshape(-1)].add(w.reshape(-1))
-    tau = tau.reshape(j_n, a_n, o_n, y_n)
+    if pm.dense:   # X = 1 = J: tau[0, a, o, y'] = sum_y b(y) T[a, y, y'] O[a, y', o]
+        pred = jnp.einsum("y,ayz->az", belief, pm.dense_t)                  # [A, Y']
+        tau = (pred[:, :, None] * pm.dense_o).transpose(0, 2, 1)[None]       # [1, A, O, Y']
+    else:
+        po = pm.prob_obs[:, x]                                              # [A, Y, K, O]
+        br = pm.branch[:, x]                                                # [A, Y, K]
+        ny = pm.next_y[:, x]                                                # [A, Y, K]
+        # Unnormalised successor beliefs tau[j, a, o, y'] = p(x'_j, o, y' | x, b, a).
+        w = belief[None, :, None, None] * po                                # [A, Y, K, O]
+        flat = ((br[..., None] * a_n + a_ix) * o_n + o_ix) * y_n + ny[..., None]
+        tau = jnp.zeros(j_n * a_n * o_n * y_n, belief.dtype).at[flat.reshape(-1)].add(w.reshape(-1))
+        tau = tau.reshape(j_n, a_n, o_n, y_n)
     psucc = tau.sum(-1)                                                     # [J, A, O]
     live = psucc > 0
 
+    rows = tau.reshape(j_n, a_n * o_n, y_n)
     # Lower bound: best vector of owner x'_j for each successor.
-    blk, bmask, _ = _owner_block(st, owners, single_x)                      # [J or 1, C, Y]
-    if single_x:
-        scores = jnp.einsum("jaoy,cy->jaoc", tau, blk[0])
-    else:
-        scores = jnp.einsum("jaoy,jcy->jaoc", tau, blk)
-    scores = jnp.where(bmask[:, None, None, :], scores, -jnp.inf)
-    best = jnp.argmax(scores, axis=-1)                                      # [J, A, O]
-    lo_succ = jnp.where(live, jnp.max(scores, axis=-1), 0.0)
-    if single_x:
-        chosen = blk[0][best]                                               # [J, A, O, Y]
-    else:
-        chosen = blk[jnp.arange(j_n)[:, None, None], best]
-    nxt = chosen[br[..., None], a_ix, o_ix, ny[..., None]]                  # [A, Y, K, O]
+    lo_val, lo_idx = _lower_best(st, owners, rows, single_x)                 # [J, A*O]
+    lo_succ = jnp.where(live, lo_val.reshape(j_n, a_n, o_n), 0.0)
+    chosen = st.lv[lo_idx.reshape(j_n, a_n, o_n)]                           # [J, A, O, Y]
     reward = pm.reward[:, x]                                                # [A, Y]
-    g = reward + gamma * jnp.sum(po * nxt, axis=(-2, -1))                  # [A, Y]
+    if pm.dense:   # g[a, y] = R + gamma sum_y' T[a, y, y'] sum_o O[a, y', o] chosen[a, o, y']
+        back = jnp.einsum("azo,aoz->az", pm.dense_o, chosen[0])             # [A, Y']
+        g = reward + gamma * jnp.einsum("ayz,az->ay", pm.dense_t, back)     # [A, Y]
+    else:
+        nxt = chosen[br[..., None], a_ix, o_ix, ny[..., None]]              # [A, Y, K, O]
+        g = reward + gamma * jnp.sum(po * nxt, axis=(-2, -1))              # [A, Y]
     rb = reward @ belief                                                    # [A]
     q_low = rb + gamma * lo_succ.sum(axis=(0, 2))
     a_low = jnp.argmax(q_low)
 
     # Upper bound: sawtooth at every successor.
-    pts, pval, pcor, pmask = _point_block(st, owners, single_x)
-    corner = st.corner[owners]                                              # [J, Y]
-    rows = tau.reshape(j_n, a_n * o_n, y_n)
-    if single_x:
-        ub_succ = jax.vmap(lambda c, r: _sawtooth(c, pts[0], pval[0], pcor[0], pmask[0], r))(
-            corner, rows)
-    else:
-        ub_succ = jax.vmap(_sawtooth)(corner, pts, pval, pcor, pmask, rows)
+    ub_succ = _upper_saw(st, owners, rows, single_x)
     ub_succ = jnp.where(live, ub_succ.reshape(j_n, a_n, o_n), 0.0)
     q_up = rb + gamma * ub_succ.sum(axis=(0, 2))
 
     # Current bounds at the point itself.
-    own = x[None]
-    hb, hmask, _ = _owner_block(st, own, single_x)
-    lb_here = jnp.max(jnp.where(hmask[0], hb[0] @ belief, -jnp.inf))
-    hp, hv, hc, hpm = _point_block(st, own, single_x)
-    ub_here = _sawtooth(st.corner[x], hp[0], hv[0], hc[0], hpm[0], belief[None])[0]
+    here = belief[None, None, :]
+    lb_here = _lower_best(st, x[None], here, single_x)[0][0, 0]
+    ub_here = _upper_saw(st, x[None], here, single_x)[0, 0]
     return dict(tau=tau, psucc=psucc, lo_succ=lo_succ, ub_succ=ub_succ, q_low=q_low, q_up=q_up,
                 new_vec=g[a_low], new_act=a_low.astype(jnp.int32), new_low=q_low[a_low],
                 new_up=jnp.max(q_up), lb_here=lb_here, ub_here=ub_here)
@@ -330,12 +366,9 @@ def _round(pm: Prepared, st: Bounds, key: Array, root_p: Array, eps: Array, tol:
 def _root_bounds(pm: Prepared, st: Bounds, roots: Array, *, single_x: bool):
     """Bounds at (x, initial_y[x]) for each root x [R] -> lower [R], upper [R]."""
     def one(x):
-        b = pm.initial_y[x]
-        blk, mask, _ = _owner_block(st, x[None], single_x)
-        lo = jnp.max(jnp.where(mask[0], blk[0] @ b, -jnp.inf))
-        pts, pv, pc, pm_ = _point_block(st, x[None], single_x)
-        up = _sawtooth(st.corner[x], pts[0], pv[0], pc[0], pm_[0], b[None])[0]
-        return lo, up
+        here = pm.initial_y[x][None, None, :]
+        return (_lower_best(st, x[None], here, single_x)[0][0, 0],
+                _upper_saw(st, x[None], here, single_x)[0, 0])
     return jax.vmap(one)(roots)
 
 
