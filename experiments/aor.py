@@ -39,7 +39,9 @@ METHODS = ("proposed", "nvp", "greedy", "random", "static")
 METRICS = ("belief", "steps", "torque", "accuracy", "e_loc_cm", "e_ori_deg")
 # Modules of the planning side whose source enters the cache keys of stages 3-5.
 _PLANNING_MODULES = ("avr/aor/task.py", "avr/aor/planner.py", "avr/pomdp/solver.py",
-                     "avr/pomdp/model.py", "experiments/aor.py")
+                     "avr/pomdp/bounds.py", "avr/pomdp/model.py")
+# Bump when the IK / cost-term code below changes (it is part of the viewpoint-table cache key).
+VIEWTABLE_VERSION = 1
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -260,10 +262,10 @@ def robot_table(cfg: Config, base_xy) -> dict:
                     j_e=np.asarray(table["j_e"], np.float64),
                     positions=poses[:, :3, 3], source=np.array(table["source"]))
 
-    inputs = dict(grid=grid, base_xy=list(map(float, base_xy)), robot=cfg.robot)
+    inputs = dict(grid=grid, base_xy=list(map(float, base_xy)), robot=cfg.robot,
+                  version=VIEWTABLE_VERSION, ik=[IK_POS_TOL, IK_ROT_TOL, IK_SEEDS])
     out = cached_npz(cfg.cache_dir, "viewtable", inputs, compute,
-                     modules=tuple(f"avr/robot/{p.name}" for p in sorted((REPO / "avr/robot").glob("*.py")))
-                     + ("experiments/aor.py",))
+                     modules=tuple(f"avr/robot/{p.name}" for p in sorted((REPO / "avr/robot").glob("*.py"))))
     if not out["reachable"].any():
         raise ConfigError(f"no planning viewpoint about the object at {tuple(base_xy)} is reachable "
                           f"from the robot base {cfg.robot.base} (check 'robot.base', "
@@ -525,6 +527,16 @@ def scenes(cfg: Config) -> list:
             for t in cfg.eval.targets]
 
 
+def prepare_stages(cfg: Config, progress: bool = True) -> None:
+    """Stages 1-4 only (perception, viewpoint tables, test scans): fills the cache, solves nothing
+    (e.g. to run the perception on one machine and the solves on another)."""
+    rec, om = build_perception(cfg, progress)
+    for spec in scenes(cfg):
+        for oi, (c, x, y, yaw) in enumerate(spec):
+            table = robot_table(cfg, (round(x, 6), round(y, 6)))
+            test_scans(cfg, rec, om, spec, oi, np.flatnonzero(table["reachable"]), progress)
+
+
 def run(cfg: Config, out: Path, progress: bool = True, command: str = "") -> dict:
     import jax
     jax.config.update("jax_compilation_cache_dir", str(REPO / ".cache" / "jax"))
@@ -557,27 +569,56 @@ def run(cfg: Config, out: Path, progress: bool = True, command: str = "") -> dic
     timings["planning_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
+    batches = [(cfg.eval.runs, out)]
+    if cfg.eval.large_runs > 0:
+        batches.append((cfg.eval.large_runs, out / f"runs{cfg.eval.large_runs}"))
+    results = {}
+    for runs, where in batches:
+        results[runs] = evaluate_and_write(cfg, rec, om, positions, runs, where, progress)
+    timings["episodes_s"] = time.perf_counter() - t
+    timings["total_s"] = time.perf_counter() - t_start
+    for runs, where in batches:
+        comp = comparison(results[runs])
+        meta = dict(command=command, config=dataclasses.asdict(cfg), runs_per_object=runs,
+                    timings=timings, solver=solver_info, comparison=comp,
+                    model=dict(hypotheses=om.hyps.num, observations=om.num_observations,
+                               classes=[objects.class_names()[c] for c in om.class_ids]),
+                    viewpoints={f"{k}": dict(reachable=int(len(v[1].views)),
+                                             total=int(len(v[0]["reachable"])),
+                                             source=str(v[0].get("source", "")))
+                                for k, v in positions.items()})
+        (where / "meta.json").write_text(json.dumps(meta, indent=2, default=_json_default))
+        if comp:
+            log(f"{runs} runs per object: energy saving vs NVP {100 * comp['saving']:.1f} % "
+                f"(accuracy {comp['accuracy_proposed']:.2f} vs {comp['accuracy_nvp']:.2f}); "
+                f"goal met: {comp['goal_met']}")
+    log(f"done in {timings['total_s']:.1f} s -> {out}")
+    return results[cfg.eval.runs]
+
+
+def evaluate_and_write(cfg: Config, rec, om, positions: dict, runs: int, out: Path,
+                       progress: bool) -> dict:
+    """Episodes of every method on every object of every scene; summary, tables, plots in out."""
+    from avr.aor import evaluate, objects
+    out.mkdir(parents=True, exist_ok=True)
     summary, per_object, runs_out = {}, [], {}
     for si, spec in enumerate(scenes(cfg)):
         for oi, (c, x, y, yaw) in enumerate(spec):
             table, pm, policies = positions[(round(x, 6), round(y, 6))]
             scans = test_scans(cfg, rec, om, spec, oi, pm.views, progress)
             res = run_object(cfg, om, pm, policies, scans, table, objects.class_index(c), yaw,
-                             (x, y), cfg.eval.runs, cfg.seed * 1000 + si * 10 + oi)
-            rows = {}
-            for method in METHODS:
-                from avr.aor import evaluate
-                rows[method] = {k: _clean(v) for k, v in evaluate.summarise(res[method]).items()}
+                             (x, y), runs, cfg.seed * 1000 + si * 10 + oi)
+            rows = {m: {k: _clean(v) for k, v in evaluate.summarise(res[m]).items()}
+                    for m in METHODS}
             per_object.append((spec[0][0], oi, c, rows))
             if oi == 0:
                 summary[c] = rows
                 runs_out[c] = {m: {k: np.asarray(v).tolist() for k, v in res[m].items()
                                    if k in ("belief", "steps", "torque", "correct", "guess",
-                                            "e_loc_cm", "e_ori_deg", "trace_views")}
+                                            "e_loc_cm", "e_ori_deg", "trace_views",
+                                            "trace_belief", "trace_energy")}
                                for m in METHODS}
                 plot_fig2(out / f"fig2_{c}.png", c, res)
-    timings["episodes_s"] = time.perf_counter() - t
-
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     write_tables(out, summary)
     lines = ["scene_target,object_index,object,method," + ",".join(METRICS)]
@@ -586,20 +627,7 @@ def run(cfg: Config, out: Path, progress: bool = True, command: str = "") -> dic
             lines.append(f"{target},{oi},{c},{method}," + ",".join(str(s[k]) for k in METRICS))
     (out / "objects.csv").write_text("\n".join(lines) + "\n")
     (out / "runs.json").write_text(json.dumps(runs_out))
-    timings["total_s"] = time.perf_counter() - t_start
-    comp = comparison(summary)
-    meta = dict(command=command, config=dataclasses.asdict(cfg), timings=timings,
-                solver=solver_info, comparison=comp,
-                model=dict(hypotheses=om.hyps.num, observations=om.num_observations,
-                           classes=[objects.class_names()[c] for c in om.class_ids]),
-                viewpoints={f"{k}": dict(reachable=int(len(v[1].views)),
-                                         total=int(len(v[0]["reachable"])))
-                            for k, v in positions.items()})
-    (out / "meta.json").write_text(json.dumps(meta, indent=2, default=_json_default))
-    if comp:
-        log(f"energy saving vs NVP: {100 * comp['saving']:.1f} % (accuracy {comp['accuracy_proposed']:.2f}"
-            f" vs {comp['accuracy_nvp']:.2f}); goal met: {comp['goal_met']}")
-    log(f"done in {timings['total_s']:.1f} s -> {out}")
+    return summary
     return summary
 
 
@@ -610,6 +638,8 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a config key, e.g. eval.runs=50 (repeatable)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
+    ap.add_argument("--prepare-only", action="store_true",
+                    help="run the perception, viewpoint-table and test-scan stages only (cache)")
     args = ap.parse_args(argv)
     try:
         cfg = load_config(args.config, args.set)
@@ -618,7 +648,10 @@ def main(argv=None) -> int:
         return 2
     command = "python -m experiments.aor " + " ".join(argv if argv is not None else sys.argv[1:])
     try:
-        run(cfg, Path(args.out), progress=not args.no_progress, command=command)
+        if args.prepare_only:
+            prepare_stages(cfg, progress=not args.no_progress)
+        else:
+            run(cfg, Path(args.out), progress=not args.no_progress, command=command)
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -100,6 +100,7 @@ class RandomConfig:
 class EvalConfig:
     targets: tuple = ("mug", "bottle", "handlebottle", "glasses")
     runs: int = 5                    # runs per target from random initial viewpoints
+    large_runs: int = 0              # > 0: also this many runs per target, written to DIR/runs<N>/
     test_scans: int = 4              # fresh test scans per (object, viewpoint)
     horizon: int = 12                # at most this many scans after the initial one
     target_position: tuple = (0.0, 0.0)

@@ -141,3 +141,26 @@ def test_view_grid_geometry():
         recognition.ViewGrid.ring(70.0, (20.0,))
     with pytest.raises(ValueError, match="elevations"):
         recognition.ViewGrid((0.0,), (95.0,))
+
+
+def test_scaled_instance_matches_transformed_primitives():
+    # A mug instance (torus handle included) scaled 1.2 radially, 0.85 vertically, yawed and moved,
+    # against the same primitives with the transform folded into their affine maps.
+    sr, sh, yaw, pos = 1.2, 0.85, 0.7, np.array([0.05, -0.03, 0.0])
+    scene = objects.make_scene([("mug", pos[0], pos[1], yaw, sr, sh)])
+    lin = geometry.rot_z(yaw) @ np.diag([sr, sr, sh])
+    prims = [objects.Primitive(p.kind, np.concatenate([lin @ p.affine[:, :3],
+                                                       (lin @ p.affine[:, 3] + pos)[:, None]], 1), p.params)
+             for p in objects.get_class("mug").primitives]
+    rng = np.random.default_rng(7)
+    o = rng.uniform(-0.4, 0.4, (1500, 3)) + np.array([0.0, 0.0, 0.5])
+    d = rng.uniform(-0.1, 0.1, (1500, 3)) + np.array([0.05, -0.03, 0.05]) - o
+    hits = sensor.raycast(scene, o, d, include_table=False)
+    t_ref, n_ref = sensor.raycast_primitives(prims, o, d)
+    f = np.isfinite(t_ref)
+    assert f.sum() > 200
+    np.testing.assert_array_equal(np.isfinite(hits.t), f)
+    np.testing.assert_allclose(hits.t[f], t_ref[f], rtol=1e-9)
+    np.testing.assert_allclose(hits.normals[f], n_ref[f], atol=1e-7)
+    with pytest.raises(ValueError, match="scales must be > 0"):
+        objects.make_scene([("mug", 0, 0, 0, 0.0, 1.0)])

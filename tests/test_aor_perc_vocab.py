@@ -191,3 +191,16 @@ def test_symmetric_shortcut_matches_direct_scans(rec):
         assert short["top_class"][0, k, 0] == direct["top_class"][0, k, 0]
         np.testing.assert_allclose(short["centroid"][0, k], direct["centroid"][0, k], atol=2e-4)
         assert abs(int(short["num_points"][0, k, 0]) - int(direct["num_points"][0, k, 0])) <= 3
+
+
+def test_instance_jitter_statistics_and_validation():
+    scene = objects.make_scene([("mug", 0.0, 0.0, 0.0), ("can", 0.2, 0.0, 0.0)])
+    assert recognition.jitter_scene(scene, 0.0, np.random.default_rng(0)) is scene
+    rng = np.random.default_rng(1)
+    s = np.array([[(po.radial_scale, po.height_scale) for po in recognition.jitter_scene(scene, 0.1, rng).objects]
+                  for _ in range(2000)])                                    # [2000, 2 objects, 2]
+    assert np.all(np.abs(s - 1.0) <= 0.25 + 1e-12)                          # clipped at 2.5 sigma
+    assert abs(s.mean() - 1.0) < 0.005 and abs(s.std() - 0.1) < 0.01
+    assert abs(np.corrcoef(s[:, 0, 0], s[:, 0, 1])[0, 1]) < 0.1            # radial, height independent
+    with pytest.raises(ValueError, match="instance_jitter"):
+        recognition.PerceptionSettings(instance_jitter=0.5)

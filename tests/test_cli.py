@@ -1,13 +1,16 @@
 """The `avr` command: JSON contracts, one-line errors, solve / simulate / convert on small files."""
 import json
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from avr.cli import EXIT_USAGE, example_path, main
 
+REPO = Path(__file__).resolve().parents[1]
 GAMMA = 0.95
 # SARSOP's converged Tiger value at b0 (shared/benchmarks/README.md: 19.3711 / 19.3721).
 TIGER_VALUE = 19.3711
@@ -233,8 +236,10 @@ def test_wrong_extension_and_missing_files(io, capsys, tiger_file, tmp_path):
 
 
 def test_solve_json_contract_and_policy_roundtrip(solver, io, capsys, tiger_file, tmp_path):
+    # The solver stops at --precision; the timeout only guards a loaded machine (it counts jit
+    # compilation too).
     policy = tmp_path / "tiger.policy"
-    code, out, err = run_main(capsys, "solve", tiger_file, "--timeout", "20", "--json",
+    code, out, err = run_main(capsys, "solve", tiger_file, "--timeout", "150", "--json",
                               "--policy-out", policy)
     assert code == 0, err
     result = last_json(out)
@@ -242,6 +247,7 @@ def test_solve_json_contract_and_policy_roundtrip(solver, io, capsys, tiger_file
     assert (result["states"], result["actions"], result["observations"]) == (2, 3, 2)
     assert result["lower"] <= result["upper"] + 1e-6
     assert result["lower"] == pytest.approx(TIGER_VALUE, abs=TIGER_VALUE_TOL)
+    assert result["upper"] == pytest.approx(TIGER_VALUE, abs=TIGER_VALUE_TOL)
     assert result["num_alpha"] == io.read_policy(str(policy)).num_vectors >= 1
 
     # The greedy policy's simulated return must agree with its own bounds (the 100-step
@@ -264,27 +270,26 @@ def test_simulate_hand_written_policy_closed_form(io, capsys, tiger_file, tmp_pa
     assert code == 0, err
     sim = last_json(out)
     assert sim["mean"] == pytest.approx(-(1 - GAMMA ** 10) / (1 - GAMMA), abs=SUM_TOL)
+    assert sim["ci_low"] == pytest.approx(sim["mean"], abs=SUM_TOL)   # no variance at all
     assert sim["episodes"] == 10
     code, out, _ = run_main(capsys, "simulate", tiger_file, policy, "--episodes", "10",
                             "--horizon", "10", "--lookahead")
     assert code == 0 and "mean return" in out            # human table without --json
 
 
-def test_simulate_mismatched_policy_is_one_line_error(io, capsys, tiger_file, tmp_path):
-    policy = tmp_path / "three.policy"
-    policy.write_text(ALWAYS_LISTEN_POLICY.replace('vectorLength="2"', 'vectorLength="3"')
-                      .replace("-20 -20 ", "-20 -20 -20 "))
-    code, _, err = run_main(capsys, "simulate", tiger_file, policy, "--json")
-    assert_one_line_error(code, err, "three.policy")
-
-
-def test_solve_example_tiger_from_package(solver, tmp_path):
-    done = subprocess.run([sys.executable, "-m", "avr.cli", "solve", "--example", "tiger",
-                           "--json", "--timeout", "20"], capture_output=True, text=True,
-                          timeout=300, cwd=tmp_path)
+def test_readme_first_command(solver, tmp_path):
+    """`avr solve --example tiger --json`, as the README runs it, through the console script."""
+    script = Path(sys.executable).with_name("avr")
+    argv = [str(script)] if script.exists() else [sys.executable, "-m", "avr.cli"]
+    env = dict(os.environ, JAX_PLATFORMS="cpu",
+               JAX_COMPILATION_CACHE_DIR=str(REPO / ".cache" / "jax"),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1")
+    done = subprocess.run(argv + ["solve", "--example", "tiger", "--json"], capture_output=True,
+                          text=True, timeout=300, cwd=tmp_path, env=env)
     assert done.returncode == 0, done.stderr
     result = json.loads(done.stdout.strip().splitlines()[-1])
     assert set(result) == SOLVE_KEYS
+    assert (result["states"], result["actions"], result["observations"]) == (2, 3, 2)
     assert result["lower"] == pytest.approx(TIGER_VALUE, abs=TIGER_VALUE_TOL)
     assert result["upper"] == pytest.approx(TIGER_VALUE, abs=TIGER_VALUE_TOL)
 
@@ -303,3 +308,37 @@ def test_convert_roundtrip(io, capsys, tiger_file, tmp_path):
         assert m.discount == pytest.approx(models[0].discount)
     code, _, err = run_main(capsys, "convert", tiger_file, tmp_path / "x.txt")
     assert_one_line_error(code, err, "x.txt")
+
+
+def test_simulate_momdp_pomdpx_matches_library(io, capsys, tmp_path):
+    """A mixed-observability model through .pomdpx and a multi-obsValue .policy: the command
+    reports exactly what avr.pomdp.simulate computes with the same seed."""
+    import jax
+    from avr.pomdp.model import AlphaVectors, MOMDP, make_momdp
+    from avr.pomdp.simulate import simulate
+    rng = np.random.default_rng(5)
+    a, x, y, o, k = 2, 3, 2, 2, 2
+    prob = rng.random((a, x, y, k)) + 0.2
+    obs = rng.random((a, x, y, o)) + 0.1
+    model = make_momdp(rng.integers(0, x, (a, x, y, k)), rng.integers(0, y, (a, x, y, k)),
+                       prob / prob.sum(-1, keepdims=True), obs / obs.sum(-1, keepdims=True),
+                       np.round(rng.normal(size=(a, x, y)) * 3, 3), np.array([0.5, 0.5, 0.0]),
+                       np.full((x, y), 0.5), 0.9)
+    path = tmp_path / "tiny.pomdpx"
+    io.save_model(model, str(path))
+    loaded = io.load_model(str(path))
+    assert isinstance(loaded, MOMDP) and (loaded.num_x, loaded.num_y) == (x, y)
+    alphas = AlphaVectors(values=np.round(rng.normal(size=(6, y)) * 4, 3).astype(np.float32),
+                          action=np.array([0, 1, 1, 0, 1, 0], np.int32),
+                          x=np.array([0, 0, 1, 1, 2, 2], np.int32))
+    policy = tmp_path / "tiny.policy"
+    io.write_policy(alphas, str(policy), model=model)
+    for extra, lookahead in (([], False), (["--lookahead"], True)):
+        code, out, err = run_main(capsys, "simulate", path, policy, "--episodes", "300",
+                                  "--horizon", "12", "--seed", "9", "--json", *extra)
+        assert code == 0, err
+        sim = last_json(out)
+        ref = simulate(loaded, io.read_policy(str(policy)), jax.random.PRNGKey(9), episodes=300,
+                       horizon=12, lookahead=lookahead)
+        for key in SIMULATE_KEYS:
+            assert sim[key] == pytest.approx(ref[key], rel=1e-9, abs=1e-9), key

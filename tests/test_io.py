@@ -516,6 +516,41 @@ def test_writer_from_constructed_momdp_with_stochastic_x_and_y_given_x(tmp_path)
     assert_same_momdp(m, b, tol=1e-6)
 
 
+@pytest.mark.parametrize("expand", [1, 1 << 20])
+def test_pomdpx_sparse_cpt_path_matches_dense(benchmarks_dir, tmp_path, monkeypatch, expand):
+    """A CPT too big for a dense table is read sparsely (as for a flat RockSample_7_8 written
+    as POMDPX): force that path on small files and compare with the dense reading. expand=1
+    stores every '*' block as a clear plus its non-zeros; 2^20 expands them with their zeros."""
+    import avr.pomdp.io.pomdpx as px
+    cases = [write(tmp_path, "f.pomdpx", FACTORED), benchmarks_dir / "Hallway.pomdpx",
+             benchmarks_dir / "TagAvoid.pomdpx"]
+    hallway = load_model(benchmarks_dir / "Hallway.pomdp")
+    save_model(hallway, tmp_path / "hallway_flat.pomdpx")      # one y_1 | action y_0 CPT
+    cases.append(tmp_path / "hallway_flat.pomdpx")
+    dense = [load_model(c) for c in cases]
+    monkeypatch.setattr(px, "_SPARSE_CPT", 8)
+    monkeypatch.setattr(px, "_EXPAND", expand)
+    for c, d in zip(cases, dense):
+        sp = load_model(c)
+        assert type(sp) is type(d)
+        assert_same_flat(d, sp, tol=0)
+    # and its row-sum errors still name the Entry's line
+    bad = FACTORED.replace("0.2 0.8 0.7 0.3", "0.2 0.8 0.7 0.2")
+    expect_error(write(tmp_path, "s.pomdpx", bad), line_of(bad, "0.2 0.8 0.7 0.2"), "sum to 0.9")
+
+
+@pytest.mark.slow
+def test_rocksample_7_8_converts_both_ways(benchmarks_dir, tmp_path):
+    a = load_model(benchmarks_dir / "RockSample_7_8.pomdp")
+    for ext in (".pomdp", ".pomdpx"):
+        save_model(a, tmp_path / f"rs{ext}")
+        t0 = time.process_time()
+        b = load_model(tmp_path / f"rs{ext}")
+        print(f"RockSample_7_8 re-read from {ext}: {time.process_time() - t0:.2f} s CPU")
+        for k in ("next_state", "next_prob", "observation", "reward", "initial_belief"):
+            np.testing.assert_array_equal(np.asarray(getattr(a, k)), np.asarray(getattr(b, k)))
+
+
 # ---------------------------------------------------------------------------------------------
 # Malformed input: one line "FILE:LINE: message"
 
@@ -577,7 +612,7 @@ def test_error_pomdpx_content(tmp_path):
                  "'d' is not a value of h0")
     bad = FACTORED.replace("0.2 0.8 0.7 0.3", "0.2 0.8 0.7 0.2")
     expect_error(write(tmp_path, "s.pomdpx", bad), line_of(bad, "0.2 0.8 0.7 0.2"),
-                 "sums to 0.9")
+                 "sum to 0.9")
     bad = FACTORED.replace("0.9 0.1 0.6 0.4", "0.9 0.1 0.6 x.4")
     expect_error(write(tmp_path, "n.pomdpx", bad), line_of(bad, "x.4"), "'x.4' is not a number")
     bad = FACTORED.replace("<Parent>act p1 h1</Parent>", "<Parent>act p1 h9</Parent>")
@@ -642,7 +677,7 @@ def test_policy_writer_checks_model(benchmarks_dir, tmp_path):
                       x=np.array([0, 28], np.int32))
     write_policy(al, tmp_path / "ok.policy", m)
     assert 'numObsValue="29"' in (tmp_path / "ok.policy").read_text()
-    with pytest.raises(ValueError, match="length 30"):
+    with pytest.raises(ValueError, match="Y=30"):
         write_policy(AlphaVectors(values=np.zeros((1, 870), np.float32),
                                   action=np.zeros(1, np.int32), x=np.zeros(1, np.int32)),
                      tmp_path / "bad.policy", m)
@@ -694,5 +729,6 @@ def test_every_pomdpx_loads(benchmarks_dir, name):
     m, wall, cpu = _timed(benchmarks_dir / name)
     print(f"{name}: {wall:.2f} s wall, {cpu:.2f} s CPU")
     if name == "RockSample_11_11.pomdpx":
-        assert isinstance(m, MOMDP) and (m.num_x, m.num_y, m.num_actions) == (121, 2048, 16)
+        # 11 x 11 robot cells plus the exit cell are observed, 2^11 rock qualities hidden
+        assert isinstance(m, MOMDP) and (m.num_x, m.num_y, m.num_actions) == (122, 2048, 16)
     assert cpu < 20.0, f"{cpu:.2f} s CPU"       # SARSOP: ~37 s for RockSample_11_11

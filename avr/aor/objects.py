@@ -401,16 +401,37 @@ def hypothesis_cost_matrix(wrong_class_cost: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class PlacedObject:
-    """An object of class `class_idx` standing on the table at (x, y) with yaw (radians)."""
+    """An object of class `class_idx` standing on the table at (x, y) with yaw (radians).
+
+    radial_scale / height_scale (default 1) make an instance that differs from the class
+    prototype M_c: the model is scaled by radial_scale in its horizontal axes and height_scale
+    vertically, about its base centre (intra-class shape variation at test time).
+    """
     class_idx: int
     x: float
     y: float
     yaw: float
+    radial_scale: float = 1.0
+    height_scale: float = 1.0
+
+    def __post_init__(self):
+        if not (self.radial_scale > 0 and self.height_scale > 0):
+            raise ValueError(f"PlacedObject({self.name}): scales must be > 0, got "
+                             f"{self.radial_scale}, {self.height_scale}")
 
     @property
     def pose(self) -> np.ndarray:
-        """T_table_object [4, 4]."""
+        """T_table_object [4, 4] (rigid part; the scale acts in the object frame)."""
         return geometry.pose_matrix(geometry.rot_z(self.yaw), (self.x, self.y, 0.0))
+
+    @property
+    def scale(self) -> np.ndarray:
+        """[3] object-frame scale (radial, radial, height)."""
+        return np.array([self.radial_scale, self.radial_scale, self.height_scale])
+
+    @property
+    def footprint_radius(self) -> float:
+        return catalogue()[self.class_idx].footprint_radius * self.radial_scale
 
     @property
     def name(self) -> str:
@@ -425,7 +446,8 @@ class Scene:
 
 
 def make_scene(objects: Iterable = (), table_half_extents=(0.6, 0.4), check_overlap: bool = True) -> Scene:
-    """Scene from [(class name or index, x, y, yaw_radians), ...] or PlacedObject items.
+    """Scene from [(class name or index, x, y, yaw_radians[, radial_scale, height_scale]), ...]
+    or PlacedObject items.
 
     Raises ValueError naming the object when a class is unknown, an object leaves the table or
     (with check_overlap) two objects' footprint circles overlap.
@@ -437,10 +459,13 @@ def make_scene(objects: Iterable = (), table_half_extents=(0.6, 0.4), check_over
             po = item
         else:
             try:
-                cls, x, y, yaw = item
+                cls, x, y, yaw, *scales = item
+                if len(scales) not in (0, 2):
+                    raise ValueError
             except (TypeError, ValueError):
-                raise ValueError(f"make_scene: object {i} must be (class, x, y, yaw), got {item!r}") from None
-            po = PlacedObject(class_index(cls), float(x), float(y), float(yaw))
+                raise ValueError(f"make_scene: object {i} must be (class, x, y, yaw) or (class, x, y, "
+                                 f"yaw, radial_scale, height_scale), got {item!r}") from None
+            po = PlacedObject(class_index(cls), float(x), float(y), float(yaw), *map(float, scales))
         if not (abs(po.x) <= hx and abs(po.y) <= hy):
             raise ValueError(f"make_scene: object {i} ({po.name}) at ({po.x}, {po.y}) is off the table "
                              f"(half extents {hx}, {hy})")
@@ -450,7 +475,7 @@ def make_scene(objects: Iterable = (), table_half_extents=(0.6, 0.4), check_over
             for j in range(i + 1, len(placed)):
                 a, b = placed[i], placed[j]
                 gap = np.hypot(a.x - b.x, a.y - b.y)
-                need = catalogue()[a.class_idx].footprint_radius + catalogue()[b.class_idx].footprint_radius
+                need = a.footprint_radius + b.footprint_radius
                 if gap < need:
                     raise ValueError(f"make_scene: objects {i} ({a.name}) and {j} ({b.name}) overlap: centres "
                                      f"{gap:.3f} m apart, footprints need {need:.3f} m")

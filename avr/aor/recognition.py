@@ -156,6 +156,16 @@ class PerceptionSettings:
     keypoint_leaf: float = fpfh.KEYPOINT_LEAF
     segment_gate: float = 0.08       # m: the segment nearest the object centre, within this
     cluster_radius: float = 0.015    # m: Euclidean clustering distance (segmentation)
+    # Intra-class variation of test objects: every scan by `observe` sees each object scaled by
+    # 1 + instance_jitter * N(0, 1) (clipped to +-2.5 sigma) radially and, independently,
+    # vertically. Training views (`train_documents`) always use the prototypes (jitter 0), as
+    # the VP-tree is trained on the class models M_c and tested on real instances.
+    instance_jitter: float = 0.0
+
+    def __post_init__(self):
+        if not 0.0 <= self.instance_jitter < 0.4:
+            raise ValueError(f"PerceptionSettings: instance_jitter must be in [0, 0.4), got "
+                             f"{self.instance_jitter}")
 
     @property
     def intrinsics(self) -> sensor.Intrinsics:
@@ -193,10 +203,27 @@ def describe_segment(points, camera_position, settings: PerceptionSettings) -> O
     return Observation(feats, points.mean(0), len(points))
 
 
+def jitter_scene(scene: objects.Scene, jitter: float, rng) -> objects.Scene:
+    """The scene with every object's radial and height scale multiplied by 1 + jitter * N(0, 1)
+    (clipped to +-2.5 sigma), drawn from rng."""
+    if jitter <= 0:
+        return scene
+    z = np.clip(rng.standard_normal((len(scene.objects), 2)), -2.5, 2.5)
+    placed = tuple(dataclasses.replace(po, radial_scale=po.radial_scale * (1 + jitter * a),
+                                       height_scale=po.height_scale * (1 + jitter * b))
+                   for po, (a, b) in zip(scene.objects, z))
+    return dataclasses.replace(scene, objects=placed)
+
+
 def observe(scene: objects.Scene, pose, object_xy, settings: PerceptionSettings, rng) -> Observation:
     """Scan the whole scene (table included), segment it (table-plane removal + Euclidean
     clustering) and describe the segment of the object expected at `object_xy` [2] (the cluster
-    whose centroid is nearest in the table plane, within settings.segment_gate)."""
+    whose centroid is nearest in the table plane, within settings.segment_gate).
+
+    With settings.instance_jitter > 0 every object is first rescaled at random (`jitter_scene`).
+    """
+    rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    scene = jitter_scene(scene, settings.instance_jitter, rng)
     cloud = sensor.scan(scene, pose, rng=rng, noise=settings.depth_noise,
                         intrinsics=settings.intrinsics, include_table=True)
     missed = Observation(np.zeros((0, fpfh.FPFH_DIM)), np.full(3, np.nan), 0)
@@ -344,6 +371,7 @@ def train_documents(class_ids, grid: ViewGrid, settings: PerceptionSettings, see
     azimuth [D] rad). Views where the object is not segmented are skipped.
     """
     poses = grid.poses()
+    settings = dataclasses.replace(settings, instance_jitter=0.0)   # train on the prototypes
     feats, labels, azimuth = [], [], []
     bar = _progress_bar(len(class_ids) * grid.num, "VP-tree training views", progress)
     for c in class_ids:
@@ -379,11 +407,13 @@ def build_recogniser(classes=None, train_grid: ViewGrid | None = None,
     settings = settings or PerceptionSettings()
     path = None
     if cache_dir is not None:
-        key = cache_key("vptree", dict(classes=class_ids, grid=train_grid, settings=settings,
+        # Training ignores instance_jitter (prototypes only): it stays out of the key.
+        key = cache_key("vptree", dict(classes=class_ids, grid=train_grid,
+                                       settings=dataclasses.replace(settings, instance_jitter=0.0),
                                        branching=branching, depth=depth, seed=seed))
         path = Path(cache_dir) / f"vptree-{key}.npz"
         if path.is_file():
-            return Recogniser.load(path)
+            return dataclasses.replace(Recogniser.load(path), settings=settings)
     feats, labels, azimuth = train_documents(class_ids, train_grid, settings, seed, progress)
     if not feats:
         raise ValueError("build_recogniser: no training view produced any feature (objects out of view?)")

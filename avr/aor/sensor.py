@@ -417,13 +417,17 @@ def raycast(scene: objects.Scene, origins, directions, include_table: bool = Tru
         normals[ok] = (0.0, 0.0, 1.0)
         labels[ok] = LABEL_TABLE
     for i, po in enumerate(scene.objects):
+        # x_table = R S x_object + p (S: instance scale): rays map to the object frame by
+        # S^-1 R^T with the same ray parameter t; normals map back by R S^-1 (inverse transpose).
         rot = geometry.rot_z(po.yaw)
-        o_obj = (origins - np.array([po.x, po.y, 0.0])) @ rot      # R^T (o - p), row form
-        d_obj = directions @ rot
+        inv_scale = 1.0 / np.array([po.radial_scale, po.radial_scale, po.height_scale])
+        o_obj = ((origins - np.array([po.x, po.y, 0.0])) @ rot) * inv_scale   # S^-1 R^T (o - p)
+        d_obj = (directions @ rot) * inv_scale
         t, n = _cast_object(_compiled(po.class_idx), o_obj, d_obj)
         better = t < t_best
         t_best = np.where(better, t, t_best)
-        normals[better] = n[better] @ rot.T
+        n_tab = (n[better] * inv_scale) @ rot.T
+        normals[better] = n_tab / np.maximum(np.linalg.norm(n_tab, axis=-1, keepdims=True), 1e-300)
         labels[better] = i
     # Normals face the ray origin.
     flip = np.sum(normals * directions, axis=-1) > 0

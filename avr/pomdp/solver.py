@@ -150,10 +150,9 @@ def _upper_saw(st: Bounds, owners: Array, rows: Array, single_x: bool):
         else:
             ids = _chunk_ids(idx, start, CHUNK)
             pts, gain_c = st.pb[ids], (st.pv - st.pc)[ids]                     # [J, CH, Y], [J, CH]
-        # 1 / p(y), and a huge finite value where p(y) = 0 (b(y) * inf would give 0 * inf = nan
-        # at b(y) = 0; a finite stand-in can only make phi smaller, i.e. the bound looser).
-        inv = jnp.where(pts > 0, 1.0 / jnp.where(pts > 0, pts, 1.0), 1e30)    # [J, CH, Y]
-        ratio = jnp.min(rows[:, :, None, :] * inv[:, None], axis=-1)          # [J, R, CH]
+        inv = 1.0 / jnp.where(pts > 0, pts, 1.0)                               # [J, CH, Y]
+        ratio = jnp.min(jnp.where(pts[:, None] > 0, rows[:, :, None, :] * inv[:, None], jnp.inf),
+                        axis=-1)                                               # [J, R, CH]
         ok = (pos[None] < cnt[:, None])[:, None, :]
         gain = jnp.where(ok, ratio * gain_c[:, None, :], 0.0)
         return jnp.minimum(low, jnp.min(gain, axis=-1))

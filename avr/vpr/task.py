@@ -21,7 +21,7 @@ Encoding choices (documented in docs/vpr.md):
   observation) and the reward `forbidden_reward(costs)` = -10 (C_r + C_f). Any policy using it is
   worse than answering at once: Q(forbidden) <= P + gamma C_r < -C_f <= Q(a7). The planner also
   masks these actions (`legal_moves`), so they are never executed.
-* Observations: index 0..O_img-1 are the discretised PDVs of the new image (avr.vpr.observation),
+* Observations: index 0..O_img-1 are the discretised PDVs of the new image (avr.vpr.obsmodel),
   index O_img is "none" (after a7, after a forbidden move, and in the terminal state).
 """
 from __future__ import annotations

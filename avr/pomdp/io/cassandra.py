@@ -262,6 +262,8 @@ class _Cassandra:
         if tok == "*":
             return None
         idx = self.maps[kind].get(tok)
+        if idx is None and tok.isdigit() and int(tok) < self.sizes[kind]:
+            idx = int(tok)          # "007": the lexer reads an integer
         if idx is None:
             if tok.lstrip("-").isdigit():
                 raise self.error(i, f"{kind} number {tok} out of range [0, {self.sizes[kind]})")

@@ -35,6 +35,10 @@ from avr.pomdp.model import ROW_SUM_TOL, ModelError, MOMDP, POMDP, make_momdp, m
 # Largest dense factor table we fill (a CPT over all its parents and its variable).
 _MAX_TABLE = 64_000_000
 _F64_TABLE = 8_000_000
+# Transition CPTs with more cells than this are read sparsely (COO, last writer wins); in those,
+# blocks up to _EXPAND cells are expanded with their zeros, bigger ones stored as clears.
+_SPARSE_CPT = 4_000_000
+_EXPAND = 1 << 20
 # Largest number of joint successor slots (rows x K) while composing factors.
 _MAX_SLOTS = 60_000_000
 
@@ -62,10 +66,164 @@ class _Table:
     table: np.ndarray    # [parent sizes..., var size] (CondProb) or [parent sizes...] (Func)
     touched: np.ndarray  # [parent sizes...] int line of the last Entry writing each row (0: none)
     line: int
+    # Sparse CPTs (a transition table too big to hold densely, e.g. a flat model's
+    # [A, S, S'] written as one variable): table is None and rows holds
+    # (values [P, k] int64, probs [P, k], row sums [parent sizes...]).
+    rows: tuple = None
+
+    def row_sums(self) -> np.ndarray:
+        return self.rows[2] if self.table is None else self.table.sum(-1)
+
+    def row_nonzeros(self):
+        """(values [P, k], probs [P, k]) of the non-zeros of each parent configuration."""
+        if self.table is None:
+            return self.rows[0], self.rows[1]
+        return _row_nonzeros(self.table.reshape(-1, self.table.shape[-1]))
+
+
+class _TooBig(Exception):
+    pass
+
+
+class _SparseCPT:
+    """A CondProb table kept as COO entries, resolved last-writer-wins like the dense one.
+
+    Blocks up to _EXPAND cells are expanded with their zeros (so they override earlier
+    entries); bigger blocks (a '*' over thousands of states) are stored as a clear of the block
+    plus their non-zeros."""
+
+    def __init__(self, dims):
+        self.dims = list(dims)
+        self.coords, self.vals, self.order, self.lines = [], [], [], []
+        self.clears = []      # (order, fixed index per axis or -1)
+        self.n = 0
+        self.s_coords, self.s_vals, self.s_order, self.s_lines = [], [], [], []
+
+    def add(self, index, dash, vals, line, identity=False):
+        dims = self.dims
+        ranges = [np.arange(d) if isinstance(ix, slice) else np.array([ix])
+                  for ix, d in zip(index, dims)]
+        block = math.prod(r.size for r in ranges)
+        order = self.n
+        self.n += 1
+        if block <= _EXPAND:
+            grids = np.meshgrid(*ranges, indexing="ij")
+            if identity:
+                full = (grids[dash[0]] == grids[-1]).astype(np.float64)
+            else:
+                shape = [dims[ax] if ax in dash else 1 for ax in range(len(dims))]
+                full = np.broadcast_to(np.asarray(vals, np.float64).reshape(shape),
+                                       grids[0].shape)
+            coords = np.stack([g.ravel() for g in grids], 1)
+            self.push(coords, full.ravel(), order, line)
+            return
+        self.clears.append((order, [-1 if isinstance(ix, slice) else ix for ix in index]))
+        # non-zeros over the '-' axes, times every value of the '*' axes
+        if identity:
+            n = dims[-1]
+            nz = {dash[0]: np.arange(n), len(dims) - 1: np.arange(n)}
+            nzv = np.ones(n)
+        else:
+            vals = np.asarray(vals, np.float64).reshape([dims[ax] for ax in dash])
+            if vals.ndim == 0:       # one number for the whole block ('*' and fixed only)
+                nz, nzv = {}, vals.reshape(1)[vals.reshape(1) != 0]
+            else:
+                pos = np.nonzero(vals)
+                nz = {ax: pos[j] for j, ax in enumerate(dash)}
+                nzv = vals[pos]
+        star = [ax for ax, ix in enumerate(index) if isinstance(ix, slice) and ax not in nz]
+        count = nzv.size * math.prod(dims[ax] for ax in star)
+        if count > _MAX_SLOTS:
+            raise _TooBig(f"{count} non-zeros")
+        grids = np.meshgrid(np.arange(nzv.size), *[np.arange(dims[ax]) for ax in star],
+                            indexing="ij")
+        pick = grids[0].ravel()
+        coords = np.empty((pick.size, len(dims)), np.int64)
+        for ax, ix in enumerate(index):
+            if ax in nz:
+                coords[:, ax] = nz[ax][pick]
+            elif ax in star:
+                coords[:, ax] = grids[1 + star.index(ax)].ravel()
+            else:
+                coords[:, ax] = ix
+        self.push(coords, nzv[pick], order, line)
+
+    def single(self, index, value, line):
+        """One fully specified cell (the bulk of a written flat model): buffered in lists."""
+        self.s_coords.append(index)
+        self.s_vals.append(value)
+        self.s_order.append(self.n)
+        self.s_lines.append(line)
+        self.n += 1
+
+    def flush_singles(self):
+        if self.s_vals:
+            self.coords.append(np.array(self.s_coords, np.int64).reshape(-1, len(self.dims)))
+            self.vals.append(np.array(self.s_vals, np.float64))
+            self.order.append(np.array(self.s_order, np.int64))
+            self.lines.append(np.array(self.s_lines, np.int64))
+            self.s_coords, self.s_vals, self.s_order, self.s_lines = [], [], [], []
+
+    def push(self, coords, vals, order, line):
+        self.flush_singles()
+        self.coords.append(coords.astype(np.int64))
+        self.vals.append(np.asarray(vals, np.float64))
+        self.order.append(np.full(len(vals), order, np.int64))
+        self.lines.append(np.full(len(vals), line, np.int64))
+
+    def finish(self):
+        self.flush_singles()
+        dims = self.dims
+        n_child = dims[-1]
+        n_rows = math.prod(dims[:-1])
+        if self.coords:
+            coords = np.concatenate(self.coords)
+            vals, order, lines = (np.concatenate(x) for x in (self.vals, self.order, self.lines))
+        else:
+            coords = np.zeros((0, len(dims)), np.int64)
+            vals, order, lines = np.zeros(0), np.zeros(0, np.int64), np.zeros(0, np.int64)
+        for corder, fixed in self.clears:
+            drop = order < corder
+            for ax, ix in enumerate(fixed):
+                if ix >= 0:
+                    drop &= coords[:, ax] == ix
+            if drop.any():
+                keep = ~drop
+                coords, vals, order, lines = coords[keep], vals[keep], order[keep], lines[keep]
+        row = np.ravel_multi_index(tuple(coords[:, :-1].T), dims[:-1]) if len(dims) > 1 \
+            else np.zeros(len(vals), np.int64)
+        col = coords[:, -1]
+        key = row * n_child + col
+        idx = np.lexsort((order, key))
+        ks = key[idx]
+        last = np.ones(idx.size, bool)
+        last[:-1] = ks[1:] != ks[:-1]
+        sel = idx[last]
+        touched = np.zeros(n_rows, np.int64)
+        np.maximum.at(touched, row[sel], lines[sel])
+        sel = sel[vals[sel] != 0]
+        row, col, vals = row[sel], col[sel], vals[sel]
+        order = np.argsort(row, kind="stable")
+        row, col, vals = row[order], col[order], vals[order]
+        sums = np.bincount(row, weights=vals, minlength=n_rows)
+        counts = np.bincount(row, minlength=n_rows)
+        k = max(int(counts.max(initial=1)), 1)
+        first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        rank = np.arange(row.size) - first[row]
+        top = np.zeros((n_rows, k), np.int64)
+        top_p = np.zeros((n_rows, k))
+        top[row, rank] = col
+        top_p[row, rank] = vals
+        shape = dims[:-1]
+        return (top, top_p, sums.reshape(shape)), touched.reshape(shape)
 
 
 def _text(elem) -> str:
-    return "".join(elem.itertext()) if elem is not None else ""
+    if elem is None:
+        return ""
+    if len(elem) == 0:            # no children (comments are removed): the text itself
+        return elem.text or ""
+    return "".join(elem.itertext())
 
 
 class _Pomdpx:
@@ -235,14 +393,18 @@ class _Pomdpx:
         child = None if is_func else ref[1]
         dims = [v.size for v in pvars] + ([] if is_func else [child.size])
         size = math.prod(dims)
-        if size > _MAX_TABLE:
+        sparse = size > _SPARSE_CPT and section == "transition"
+        if size > _MAX_TABLE and not sparse:
             raise self.error(line, f"table for {vname} over {parents} has {size} entries; too large")
         ptype = param.get("type", "TBL").strip()
         if ptype != "TBL":
             raise self.error(param.sourceline, f"Parameter type {ptype!r} not supported (only TBL)")
         # float32 for the big ones (a flat model's [A, S, S] CPT written as one variable)
-        table = np.zeros(dims, dtype=np.float64 if size <= _F64_TABLE else np.float32)
-        touched = np.zeros(dims[:len(pvars)], dtype=np.int64)
+        if sparse:
+            acc = _SparseCPT(dims)
+        else:
+            table = np.zeros(dims, dtype=np.float64 if size <= _F64_TABLE else np.float32)
+            touched = np.zeros(dims[:len(pvars)], dtype=np.int64)
         axes_vars = pvars + ([] if is_func else [child])
         table_tag = "ValueTable" if is_func else "ProbTable"
         for entry in param:
@@ -280,16 +442,45 @@ class _Pomdpx:
                 if len(dash) != 2 or dash[1] != last or dims[dash[0]] != dims[last]:
                     raise self.error(tbl.sourceline, "'identity' needs exactly two '-', the last "
                                                      "on the variable, over equal sizes")
+                if sparse:
+                    self.add_sparse(acc, index, dash, None, entry.sourceline, identity=True)
+                    continue
                 vals = np.eye(dims[last])
             elif key == "uniform" and not is_func:
                 vals = np.full([dims[ax] for ax in dash], 1.0 / dims[-1])
             else:
-                vals = self.numbers(raw, tbl, math.prod(dims[ax] for ax in dash), not is_func)
-                vals = vals.reshape([dims[ax] for ax in dash])
+                count = math.prod(dims[ax] for ax in dash)
+                vals = None
+                if count == 1:          # fast path: one number, the bulk of big files
+                    try:
+                        v = float(raw)
+                    except ValueError:
+                        v = math.nan
+                    if math.isfinite(v) and (is_func or -0.0 <= v <= 1.0 + ROW_SUM_TOL):
+                        vals = np.full([1] * len(dash), v)
+                if vals is None:
+                    vals = self.numbers(raw, tbl, count, not is_func)
+                    vals = vals.reshape([dims[ax] for ax in dash])
+            if sparse:
+                if not sliced:
+                    acc.single(index, float(vals.reshape(-1)[0]), entry.sourceline)
+                else:
+                    self.add_sparse(acc, index, dash, vals, entry.sourceline)
+                continue
             shape = [dims[ax] if ax in dash else 1 for ax in sliced]
             table[tuple(index)] = vals.reshape(shape)
             touched[tuple(index[:len(pvars)])] = entry.sourceline
+        if sparse:
+            rows, touched = acc.finish()
+            return _Table(vname, parents, None, touched, line, rows=rows)
         return _Table(vname, parents, table, touched, line)
+
+    def add_sparse(self, acc, index, dash, vals, line, identity=False):
+        try:
+            acc.add(index, dash, vals, line, identity=identity)
+        except _TooBig as err:
+            raise self.error(line, f"entry has too many non-zeros for a sparse table ({err})") \
+                from None
 
     def numbers(self, raw: str, elem, count: int, prob: bool) -> np.ndarray:
         toks = raw.split()
@@ -311,7 +502,7 @@ class _Pomdpx:
         return vals
 
     def check_rows(self, t: _Table, what: str):
-        sums = t.table.sum(-1)
+        sums = t.row_sums()
         bad = np.abs(sums - 1.0) > ROW_SUM_TOL
         if bad.any():
             idx = tuple(int(i) for i in np.argwhere(bad)[0])
@@ -428,7 +619,7 @@ class _Pomdpx:
                 if when == "prev":
                     return state_value(pv)[None, :, None]
                 return self.digit(pv, nx, ny)
-            top, top_p = _row_nonzeros(t.table.reshape(-1, var.size))       # [P, kf]
+            top, top_p = t.row_nonzeros()                                  # [P, kf]
             kf = top.shape[1]
             cfg = self.config(t, vals) if t.parents else np.zeros((1, 1, 1), np.int64)
             cfg = np.broadcast_to(cfg, prob.shape)

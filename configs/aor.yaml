@@ -1,0 +1,55 @@
+# Paper 2, full evaluation: all 23 classes (276 hypotheses H(c, r), 148 after merging the yaws of
+# symmetric classes), the 160 x 120 D415-like camera, 10 noisy scans per (viewpoint, hypothesis)
+# for Pr(o | v, h), 5 runs per target (paper Tables I, II) plus a 50-run batch (DIR/runs50/).
+# The target stands at the table centre; two other objects stand beside it and are recognised
+# too, object by object (objects.csv).
+seed: 0
+cache_dir: .cache/aor
+classes: all
+perception:
+  width: 160
+  height: 120
+  tree_branching: 16
+  tree_levels: 3
+  train_azimuth_step_deg: 30.0
+  train_elevations_deg: [15.0, 35.0, 55.0, 75.0]
+viewpoints:
+  azimuth_step_deg: 30.0
+  elevations_deg: [20.0, 45.0, 70.0]
+  radius: 0.6
+  look_height: 0.08
+robot:
+  payload: hand+camera
+  base: [-0.3, 0.0, 0.0]
+training:
+  scans: 10
+obs:
+  yaw_bins: 4
+  laplace: 1.0
+cost:
+  wrong_class: 4.0
+  orientation_weight: 1.0
+  move_fixed: 0.05
+  move_per_m: 0.5
+proposed:
+  lambda_m: 0.05
+  lambda_e: 0.3
+solver:
+  timeout: 120.0
+  precision: 0.001
+  discount: 0.99
+  lookahead: true
+greedy:
+  beta: 2.0
+random:
+  stop_belief: 0.9
+  max_steps: 6
+eval:
+  targets: [mug, bottle, handlebottle, glasses]
+  runs: 5
+  large_runs: 50
+  test_scans: 6
+  horizon: 12
+  target_position: [0.0, 0.0]
+  target_yaw_deg: 60.0
+  distractors: [[can, 0.05, 0.25, 0.0], [cereal_box, 0.05, -0.25, 30.0]]
