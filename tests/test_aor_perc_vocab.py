@@ -167,7 +167,7 @@ def test_observation_model_rows_sum_to_one_and_cache(rec, cache):
     assert om.obs_prob.shape == (4, H, om.num_observations) == (4, H, 4 + 1 + 4 + 1)
     np.testing.assert_allclose(om.obs_prob.sum(-1), 1.0, atol=1e-12)
     np.testing.assert_array_equal(om.counts.sum(-1), 1)
-    assert len(list(cache.glob("obsscans-*.npz"))) == 1
+    assert len(list(cache.glob("obsscans-*.npz"))) == 3          # one file per class
     # noise-free scans from planning elevation 40 deg vs training 30/60: still mostly right
     k_true = om.hyps.hyp_class
     obs_class = np.concatenate([np.full(s, k) for k, s in enumerate(om.layout.size)] + [[-1]])

@@ -4,7 +4,6 @@ References are independent of the readers: hand-computed arrays for tiny hand-wr
 the other format of the same benchmark problem, and NumPy brute force (dense T and O) for the
 expected reward sum_{s', o} T(s'|s,a) O(o|s',a) R(s,a,s',o).
 """
-import os
 import time
 
 import numpy as np
@@ -12,8 +11,7 @@ import pytest
 
 from avr.pomdp.io import (ParseError, convert, load_model, read_policy, read_pomdp, read_pomdpx,
                           save_model, write_policy, write_pomdp, write_pomdpx)
-from avr.pomdp.model import (MOMDP, POMDP, AlphaVectors, dense_transition, make_momdp,
-                             make_pomdp, to_flat)
+from avr.pomdp.model import MOMDP, POMDP, AlphaVectors, dense_transition, make_momdp, to_flat
 
 # Float32 storage: probabilities written with the shortest float32 repr read back exactly, but
 # rows are renormalised in float64 on read, which may move the last bit.
@@ -135,6 +133,20 @@ def test_tiger_names_matrix_identity_uniform(tmp_path):
     assert m.discount == pytest.approx(0.95)
 
 
+def test_crlf_tabs_and_trailing_comments(tmp_path):
+    plain = read_pomdp(write(tmp_path, "a.pomdp", TIGER))
+    text = TIGER.replace("\n", "  # note: T: O: R: in a comment\n").replace(" : ", "\t:\t")
+    (tmp_path / "b.pomdp").write_bytes(text.replace("\n", "\r\n").encode())
+    other = read_pomdp(tmp_path / "b.pomdp")
+    assert_same_flat(plain, other, tol=0)
+    assert other.state_names == plain.state_names
+
+
+def test_empty_and_header_only_files(tmp_path):
+    expect_error(write(tmp_path, "e.pomdp", ""), 1, "no statements")
+    expect_error(write(tmp_path, "h.pomdp", "hello\ndiscount: 0.9\n"), 1, "unexpected text 'hello'")
+
+
 COUNTS_WILDCARDS_COST = """\
 discount: 0.9
 values: cost
@@ -244,8 +256,8 @@ def test_full_reward_tensor_matches_bruteforce(tmp_path):
               for t in range(S)]
     lines += [f"O: {a} : {t} : {o} {float(Ob[a, t, o])!r}" for a in range(A) for t in range(S)
               for o in range(O)]
-    lines += [f"R: {a} : {s} : {t} : {o} {float(R[a, s, t, o])!r}" for a in range(A) for s in range(S)
-              for t in range(S) for o in range(O)]
+    lines += [f"R: {a} : {s} : {t} : {o} {float(R[a, s, t, o])!r}" for a in range(A)
+              for s in range(S) for t in range(S) for o in range(O)]
     m = read_pomdp(write(tmp_path, "r.pomdp", "\n".join(lines) + "\n"))
     want = np.zeros((A, S))
     for a in range(A):
@@ -551,6 +563,106 @@ def test_rocksample_7_8_converts_both_ways(benchmarks_dir, tmp_path):
             np.testing.assert_array_equal(np.asarray(getattr(a, k)), np.asarray(getattr(b, k)))
 
 
+def sarsop_accepts(path):
+    """Re-check a written .pomdpx against the rules of SARSOP's parser (APPL FactoredPomdp.cpp,
+    Function.cpp, SparseTable.cpp), independently of our reader: every Entry expanded over its
+    '*'/'-' tokens the way Function::fillTables does, duplicates resolved as convertForUse does
+    (stable sort by value, the later of equal entries kept, zeros dropped), then
+    checkNoMissingEntries (every parent configuration has an entry), the belief rows summing to
+    1 (SARSOP exits otherwise), 'identity' only with one '-' among the parents and the last
+    token '-', no 'uniform' outside the initial belief, and validateModel's DBN rules."""
+    import itertools
+    from lxml import etree
+    root = etree.parse(str(path)).getroot()
+    values, observed, curr, prev = {}, {}, set(), set()
+    for v in root.find("Variable"):
+        names = (v.findtext("ValueEnum") or "").split()
+        if v.tag == "StateVar":
+            for key in ("vnamePrev", "vnameCurr"):
+                values[v.get(key)] = names
+                observed[v.get(key)] = v.get("fullyObs", "false") == "true"
+            curr.add(v.get("vnameCurr"))
+            prev.add(v.get("vnamePrev"))
+        elif v.tag in ("ObsVar", "ActionVar"):
+            values[v.get("vname")] = names
+        else:
+            values[v.get("vname")] = ["rew"]
+    for section in ("InitialStateBelief", "StateTransitionFunction", "ObsFunction"):
+        for cp in root.find(section):
+            var = cp.findtext("Var").strip()
+            parents = cp.findtext("Parent").split()
+            parents = [] if parents == ["null"] else parents
+            axes = parents + [var]
+            table = {}
+            for k, entry in enumerate(cp.iter("Entry")):
+                inst = entry.findtext("Instance").split()
+                assert len(inst) == len(axes)
+                raw = entry.findtext("ProbTable").strip().lower()
+                assert raw != "uniform" or section == "InitialStateBelief"
+                if raw == "identity":
+                    assert inst[:-1].count("-") == 1 and inst[-1] == "-", inst
+                    d = inst.index("-")
+                    n = len(values[var])
+                    assert len(values[axes[d]]) == n
+                    probs = np.eye(n).ravel()          # over the two '-': (parent d, var)
+                else:
+                    probs = np.array(raw.split(), float)
+                dash = [i for i, t in enumerate(inst) if t == "-"]
+                assert probs.size == int(np.prod([len(values[axes[i]]) for i in dash]))
+                probs = probs.reshape([len(values[axes[i]]) for i in dash])
+                ranges = [range(len(values[a])) if t in ("*", "-") else [values[a].index(t)]
+                          for a, t in zip(axes, inst)]
+                for cell in itertools.product(*ranges):
+                    table.setdefault(cell[:-1], {})[cell[-1]] = (k, probs[tuple(cell[i]
+                                                                               for i in dash)])
+            for combo in itertools.product(*[range(len(values[a])) for a in parents]):
+                assert combo in table, f"{var}: no entry for {combo} (checkNoMissingEntries)"
+                total = sum(p for _, p in table[combo].values())
+                if section == "InitialStateBelief":
+                    assert abs(total - 1) <= 1e-6, (var, combo, total)
+                else:
+                    assert abs(total - 1) <= 1e-5, (var, combo, total)
+            if section == "StateTransitionFunction":
+                for p in parents:
+                    if p in curr:
+                        assert not observed[var], f"observed {var} has current parent {p}"
+                        assert observed[p], f"hidden {var} has hidden current parent {p}"
+            if section == "ObsFunction":
+                assert not any(p in prev for p in parents)
+    return True
+
+
+def test_written_pomdpx_follows_sarsop_parser_rules(benchmarks_dir, tmp_path):
+    rng = np.random.default_rng(5)
+    A, X, Y = 2, 3, 2
+    joint = rng.dirichlet(np.ones(X * Y), size=(A, X, Y)).reshape(A, X, Y, X * Y)
+    order = np.argsort(-joint, -1)
+    y_on_x = make_momdp(order // Y, order % Y, np.take_along_axis(joint, order, -1),
+                        rng.dirichlet(np.ones(2), size=(A, X, Y)), rng.normal(size=(A, X, Y)),
+                        np.array([0.2, 0.8, 0.0]), rng.dirichlet(np.ones(Y), size=X), 0.9)
+    models = [load_model(benchmarks_dir / "Tiger.pomdp"),
+              load_model(benchmarks_dir / "Hallway.pomdp"),
+              read_pomdpx(write(tmp_path, "f.pomdpx", FACTORED)), y_on_x]
+    for k, m in enumerate(models):
+        path = tmp_path / f"w{k}.pomdpx"
+        write_pomdpx(m, path)
+        assert sarsop_accepts(path)
+        assert_same_flat(m, read_pomdpx(path), tol=1e-6)
+    # the checker itself rejects what SARSOP rejects: a CPT row with no entry ...
+    text = (tmp_path / "w2.pomdpx").read_text()
+    first = text.index("<Entry><Instance>stay s0 * s0</Instance>")
+    end = text.index("</Entry>", first) + len("</Entry>")
+    (tmp_path / "bad.pomdpx").write_text(text[:first] + text[end:])
+    with pytest.raises(AssertionError, match="checkNoMissingEntries"):
+        sarsop_accepts(tmp_path / "bad.pomdpx")
+    # ... and 'uniform' in a transition
+    (tmp_path / "bad2.pomdpx").write_text(FACTORED.replace("<ProbTable>0.2 0.8 0.7 0.3",
+                                                           "<ProbTable>uniform"))
+    assert read_pomdpx(tmp_path / "bad2.pomdpx").num_x == 2     # we accept it, SARSOP doesn't
+    with pytest.raises(AssertionError):
+        sarsop_accepts(tmp_path / "bad2.pomdpx")
+
+
 # ---------------------------------------------------------------------------------------------
 # Malformed input: one line "FILE:LINE: message"
 
@@ -599,7 +711,8 @@ def test_error_truncated_files(tmp_path):
 
 
 def test_error_pomdpx_broken_xml(tmp_path):
-    text = FACTORED.replace("</CondProb>\n</StateTransitionFunction>", "\n</StateTransitionFunction>")
+    text = FACTORED.replace("</CondProb>\n</StateTransitionFunction>",
+                            "\n</StateTransitionFunction>")
     line = text[:text.index("</StateTransitionFunction>")].count("\n") + 1
     expect_error(write(tmp_path, "b.pomdpx", text), line, "broken XML")
     cut = FACTORED[:FACTORED.index("<ObsFunction>")]

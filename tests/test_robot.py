@@ -298,8 +298,14 @@ def test_viewpoint_table_cached(arm_cam, tmp_path):
     ok = t1.reachable
     np.testing.assert_allclose(t1["j_m"][ok], 1.0 / t1.manipulability[ok], rtol=1e-6)
     other = robot.table.table_key(arm_cam, views.poses, dict(restarts=5, roll_samples=1, lam=0.0,
+                                                             base_keepout=0.2,
                                                              seed=0, payload="hand+camera"))
     assert other != t1.key
+    # A camera 5 cm from the base axis is inside the base keep-out: unreachable, NaN row.
+    near = views.poses[:1].copy()
+    near[0, :3, 3] = [0.05, 0.0, 0.6]
+    t3 = robot.viewpoint_table(arm_cam, near, restarts=4, cache_dir=tmp_path)
+    assert not t3.reachable[0] and np.isnan(t3.q[0]).all()
 
 
 def test_trajectory_energy_is_potential_difference(arm_none):

@@ -139,16 +139,17 @@ def simulate_relative_scans(recogniser, class_ids, grid, scans: int, seed: int,
     segment, FPFH, VP-tree top match).
 
     Returns top_class [C, Vr, N] int (-1 missed), top_yaw [C, Vr, N] rad (the yaw estimate),
-    centroid [C, Vr, N, 3] (NaN when missed), num_points [C, Vr, N]. See avr.aor.recognition for
-    the equivariance that turns these into Pr(o | v, h) for every yaw.
+    centroid [C, Vr, N, 3] (NaN when missed), num_points [C, Vr, N], class_ids [C]. See
+    avr.aor.recognition for the equivariance that turns these into Pr(o | v, h) for every yaw.
 
     symmetric_shortcut: for a rotationally symmetric class the scans from azimuth a are the scans
     from azimuth 0 rotated by a (exactly, up to the pixel grid), so only azimuth 0 is simulated
     (N scans per elevation) and rotated copies fill the other azimuths: yaw estimates shifted by
     a, centroids rotated by a.
 
-    cache_dir: results stored as <cache_dir>/obsscans-<key>.npz, the key hashing the
-    recogniser's training inputs, classes, grid, scans, seed and the perception sources.
+    cache_dir: one file per class, <cache_dir>/obsscans-<key>.npz, the key hashing the
+    recogniser's training inputs, the class, grid, scans, seed and the perception sources, so an
+    interrupted run resumes with the classes already done.
     """
     from avr.aor import objects, recognition
     class_ids = tuple(int(objects.class_index(c)) for c in class_ids)
@@ -158,61 +159,79 @@ def simulate_relative_scans(recogniser, class_ids, grid, scans: int, seed: int,
             grid.azimuths_deg, 360.0 / NUM_REL_AZIMUTHS * np.arange(NUM_REL_AZIMUTHS)):
         raise ValueError(f"simulate_relative_scans: grid azimuths must be 0, 30, ..., 330 deg "
                          f"(use obsmodel.scan_grid), got {grid.azimuths_deg}")
-    path = None
-    if cache_dir is not None:
+    symmetric = [objects.catalogue()[c].symmetric and symmetric_shortcut for c in class_ids]
+
+    def path_of(c):
+        if cache_dir is None:
+            return None
         key = recognition.cache_key("obsscans", dict(
             recogniser=dict(classes=recogniser.class_ids, grid=recogniser.train_grid,
                             settings=recogniser.settings, tree_nodes=recogniser.vp_tree.tree.num_nodes,
                             tree_checksum=float(recogniser.vp_tree.tree.centroids.sum())),
-            classes=class_ids, grid=grid, scans=scans, seed=seed, shortcut=symmetric_shortcut),
+            cls=c, grid=grid, scans=scans, seed=seed, shortcut=symmetric_shortcut),
             modules=recognition._PERCEPTION_MODULES + ("obsmodel",))
-        path = Path(cache_dir) / f"obsscans-{key}.npz"
-        if path.is_file():
-            with np.load(path, allow_pickle=False) as z:
-                return {k: z[k] for k in z.files}
-    poses = grid.poses()
-    c_n, v_n, a_n = len(class_ids), grid.num, grid.num_azimuths
-    top_class = np.full((c_n, v_n, scans), -1, np.int64)
-    top_yaw = np.zeros((c_n, v_n, scans))
-    centroid = np.full((c_n, v_n, scans, 3), np.nan)
-    num_points = np.zeros((c_n, v_n, scans), np.int64)
-    symmetric = [objects.catalogue()[c].symmetric and symmetric_shortcut for c in class_ids]
-    total = sum(grid.num_elevations if s else v_n for s in symmetric) * scans
-    bar = recognition._progress_bar(total, "obs model scans", progress)
+        return Path(cache_dir) / f"obsscans-{key}.npz"
+
+    chunks, todo = {}, []
     for ci, c in enumerate(class_ids):
-        scene = recognition.single_object_scene(c)
-        views = [k for k in range(v_n) if not symmetric[ci] or grid.azimuth_index[k] == 0]
-        for k in views:
-            az = grid.azimuth[k]
-            for n in range(scans):
-                rng = np.random.default_rng([seed, 2, int(c), k, n])
-                ob = recogniser.observe(scene, poses[k], (0.0, 0.0), rng)
-                top_class[ci, k, n], top_yaw[ci, k, n] = recogniser.classify(ob, az)
-                centroid[ci, k, n] = ob.centroid
-                num_points[ci, k, n] = ob.num_points
-                if bar is not None:
-                    bar.update(1)
-        if symmetric[ci]:
-            for k in range(v_n):
-                a = grid.azimuth_index[k]
-                if a == 0:
-                    continue
-                k0 = k - a                                 # same elevation, azimuth 0
-                shift = grid.azimuth[k] - grid.azimuth[k0]
-                top_class[ci, k] = top_class[ci, k0]
-                top_yaw[ci, k] = np.mod(top_yaw[ci, k0] + shift, 2 * np.pi)
-                centroid[ci, k] = rotate_z(centroid[ci, k0], shift)
-                num_points[ci, k] = num_points[ci, k0]
+        path = path_of(c)
+        if path is not None and path.is_file():
+            with np.load(path, allow_pickle=False) as z:
+                chunks[c] = {k: z[k] for k in z.files}
+        else:
+            todo.append(ci)
+    total = sum(grid.num_elevations if symmetric[ci] else grid.num for ci in todo) * scans
+    bar = recognition._progress_bar(total, "obs model scans", progress) if todo else None
+    for ci in todo:
+        c = class_ids[ci]
+        chunks[c] = _scan_class(recogniser, c, grid, scans, seed, symmetric[ci], bar)
+        path = path_of(c)
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(path.stem + ".tmp.npz")
+            np.savez_compressed(tmp, **chunks[c])
+            tmp.replace(path)
     if bar is not None:
         bar.close()
-    out = dict(top_class=top_class, top_yaw=top_yaw, centroid=centroid, num_points=num_points,
-               class_ids=np.array(class_ids, np.int64))
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.stem + ".tmp.npz")
-        np.savez_compressed(tmp, **out)
-        tmp.replace(path)
+    out = {k: np.stack([chunks[c][k] for c in class_ids]) for k in
+           ("top_class", "top_yaw", "centroid", "num_points")}
+    out["class_ids"] = np.array(class_ids, np.int64)
     return out
+
+
+def _scan_class(recogniser, c: int, grid, scans: int, seed: int, shortcut: bool, bar) -> dict:
+    """Scans of one class for `simulate_relative_scans`: arrays [Vr, N(, 3)]."""
+    from avr.aor import recognition
+    poses = grid.poses()
+    v_n = grid.num
+    top_class = np.full((v_n, scans), -1, np.int64)
+    top_yaw = np.zeros((v_n, scans))
+    centroid = np.full((v_n, scans, 3), np.nan)
+    num_points = np.zeros((v_n, scans), np.int64)
+    scene = recognition.single_object_scene(c)
+    views = [k for k in range(v_n) if not shortcut or grid.azimuth_index[k] == 0]
+    for k in views:
+        az = grid.azimuth[k]
+        for n in range(scans):
+            rng = np.random.default_rng([seed, 2, int(c), k, n])
+            ob = recogniser.observe(scene, poses[k], (0.0, 0.0), rng)
+            top_class[k, n], top_yaw[k, n] = recogniser.classify(ob, az)
+            centroid[k, n] = ob.centroid
+            num_points[k, n] = ob.num_points
+            if bar is not None:
+                bar.update(1)
+    if shortcut:
+        for k in range(v_n):
+            a = grid.azimuth_index[k]
+            if a == 0:
+                continue
+            k0 = k - a                                 # same elevation, azimuth 0
+            shift = grid.azimuth[k] - grid.azimuth[k0]
+            top_class[k] = top_class[k0]
+            top_yaw[k] = np.mod(top_yaw[k0] + shift, 2 * np.pi)
+            centroid[k] = rotate_z(centroid[k0], shift)
+            num_points[k] = num_points[k0]
+    return dict(top_class=top_class, top_yaw=top_yaw, centroid=centroid, num_points=num_points)
 
 
 def rotate_z(vectors, yaw) -> np.ndarray:

@@ -26,8 +26,8 @@ from avr.pomdp.model import AlphaVectors, MOMDP, ModelError, as_momdp
 
 Array = jax.Array
 
-# Value iteration for the initial bounds stops when the largest change is below this times the
-# reward range / (1 - discount) (f32 carries ~7 digits; 1e-6 of the value scale is at its floor).
+# Value iteration for the initial bounds stops when the distance to the fixed point is below this
+# times the value scale (R_max - R_min) / (1 - discount) (f32 carries ~7 digits).
 BOUND_ITER_RTOL = 1e-6
 # Safety cap on those iterations (discount 0.95 needs ~300 to reach BOUND_ITER_RTOL).
 BOUND_MAX_ITERS = 5000
@@ -128,10 +128,12 @@ def _expect_next(pm: Prepared, value: Array) -> Array:
     return jnp.sum(pm.next_prob * value[a_idx, pm.next_x, pm.next_y], axis=-1)
 
 
-def _iterate(step, init, scale, max_iters):
+def _iterate(step, init, scale, max_iters, discount):
+    # A contraction's distance to its fixed point is at most delta / (1 - discount): stop when
+    # that is below BOUND_ITER_RTOL * scale.
     def cond(c):
         i, _, delta = c
-        return (i < max_iters) & (delta > BOUND_ITER_RTOL * scale)
+        return (i < max_iters) & (delta > BOUND_ITER_RTOL * scale * (1.0 - discount))
 
     def body(c):
         i, q, _ = c
@@ -154,7 +156,7 @@ def blind_lower(pm: Prepared, max_iters: int = BOUND_MAX_ITERS) -> Array:
     def step(q):
         return pm.reward + pm.discount * jnp.sum(pm.next_prob * q[a_idx, pm.next_x, pm.next_y], -1)
 
-    return _iterate(step, init, _value_scale(pm), max_iters)
+    return _iterate(step, init, _value_scale(pm), max_iters, pm.discount)
 
 
 @partial(jax.jit, static_argnames=("max_iters",))
@@ -172,7 +174,7 @@ def fib_upper(pm: Prepared, max_iters: int = BOUND_MAX_ITERS) -> Array:
         def step(q):
             v = jnp.max(q, axis=0)                                            # [X, Y]
             return pm.reward + pm.discount * jnp.sum(pm.next_prob * v[pm.next_x, pm.next_y], -1)
-        return _iterate(step, init, scale, max_iters)
+        return _iterate(step, init, scale, max_iters, pm.discount)
 
     onehot = jax.nn.one_hot(pm.group, pm.num_groups, dtype=pm.prob_obs.dtype)  # [A,X,Y,K,G]
 
@@ -187,7 +189,7 @@ def fib_upper(pm: Prepared, max_iters: int = BOUND_MAX_ITERS) -> Array:
         # Groups/observations that never occur have all-zero weights, hence best 0: harmless.
         return pm.reward + pm.discount * jnp.sum(best, axis=(-2, -1))
 
-    return _iterate(step, init, scale, max_iters)
+    return _iterate(step, init, scale, max_iters, pm.discount)
 
 
 # ----------------------------------------------------------------------------------------------

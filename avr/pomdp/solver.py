@@ -50,6 +50,10 @@ INIT_OWNER = 32
 # Rows per step of the chunked loops over stored vectors / points (capacities are multiples).
 CHUNK = 32
 FILL_RATIO = 0.75
+# Vectors are also pruned whenever their number has grown PRUNE_GROWTH-fold since the last
+# pruning (and exceeds PRUNE_MIN): a backup's cost is linear in the number of stored vectors.
+PRUNE_GROWTH = 1.5
+PRUNE_MIN = 64
 
 
 @struct.dataclass
@@ -610,15 +614,20 @@ def solve(model, *, timeout: float = 60.0, precision: float = 1e-3,
         return lo, up, float(root_w @ lo), float(root_w @ up)
 
     lo_r, up_r, lower, upper = bounds_now()
+    pruned_at = PRUNE_MIN
     while True:
         now = time.perf_counter() - start
-        rec = dict(time_s=now, lower=lower, upper=upper, num_alpha=int(st.ln))
+        rec = dict(time_s=now, lower=lower, upper=upper, num_alpha=int(st.ln),
+                   num_points=int(st.pn), capacity=(int(st.lv.shape[0]), int(st.pb.shape[0])))
         history.append(rec)
         if progress is not None:
             progress(rec)
         if upper - lower <= precision or now >= timeout:
             break
-        st = _ensure_room(pm, st, initial_y, per_round, single_x)
+        prune = int(st.ln) > PRUNE_GROWTH * pruned_at
+        st = _ensure_room(pm, st, initial_y, per_round, single_x, prune=prune)
+        if prune:
+            pruned_at = max(int(st.ln), PRUNE_MIN)
         gap_r = np.maximum(up_r - lo_r, 0.0)
         root_p = np.zeros(x_n, np.float32)
         root_p[roots] = root_w * np.maximum(gap_r, 1e-12)
@@ -635,8 +644,11 @@ def solve(model, *, timeout: float = 60.0, precision: float = 1e-3,
                        history=history)
 
 
-def _ensure_room(pm: Prepared, st: Bounds, initial_y, per_round: int, single_x: bool) -> Bounds:
-    """Prune and/or grow the buffers so that a round has room (recompiles only on growth)."""
+def _ensure_room(pm: Prepared, st: Bounds, initial_y, per_round: int, single_x: bool,
+                 prune: bool = False) -> Bounds:
+    """Prune and/or grow the buffers so that a round has room (recompiles only on growth).
+
+    prune: prune the vectors now even if there is room (keeps the per-backup cost down)."""
     n_cap, m_cap = st.lv.shape[0], st.pb.shape[0]
     c_cap, p_cap = st.lidx.shape[1], st.pidx.shape[1]
     ln, pn = int(st.ln), int(st.pn)
@@ -644,10 +656,10 @@ def _ensure_room(pm: Prepared, st: Bounds, initial_y, per_round: int, single_x: 
     overflow = bool(st.overflow)
     need_l = ln + per_round > n_cap or (not single_x and lmax > FILL_RATIO * c_cap)
     need_p = pn + per_round > m_cap or (not single_x and pmax > FILL_RATIO * p_cap)
-    if not (need_l or need_p or overflow):
+    if not (need_l or need_p or overflow or prune):
         return st
     vec, pts = _host_contents(st)
-    if need_l or overflow:
+    if need_l or overflow or prune:
         vec = _prune_vectors(vec, pts, initial_y)
     x_n = st.lidx.shape[0]
     cnt_l = np.bincount(vec[3], minlength=x_n).max()

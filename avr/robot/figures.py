@@ -119,7 +119,8 @@ def main(argv=None) -> int:
     table = viewpoint_table(arm, views, restarts=args.restarts, roll_samples=args.roll_samples)
     log(f"reachable {table.reachable.sum()} / {len(table)}")
     args.out.mkdir(parents=True, exist_ok=True)
-    sub = (f"{args.views} viewpoints, rho = {views.radius} m around {tuple(views.centre)}, "
+    centre = ", ".join(f"{x:g}" for x in views.centre)
+    sub = (f"{args.views} viewpoints, rho = {views.radius:g} m around ({centre}) m, "
            f"payload {args.payload}")
     plot_hemisphere(views, table, table.j_e, r"$J_E = \|g(q)\|^2$ (N$^2$m$^2$)",
                     f"Energy term J_E per viewpoint\n{sub}", args.out / "robot_viewpoints_je.png")

@@ -70,16 +70,19 @@ def table_key(arm: Arm, poses: np.ndarray, options: dict) -> str:
 
 
 def viewpoint_table(arm: Arm, viewpoints, *, restarts: int = 16, roll_samples: int = 1,
-                    lam: float = 0.0, seed: int = 0, cache_dir=None,
-                    use_cache: bool = True) -> ViewpointTable:
+                    lam: float = 0.0, seed: int = 0, base_keepout: float = 0.2,
+                    cache_dir=None, use_cache: bool = True) -> ViewpointTable:
     """IK + cost terms of every viewpoint (a Viewpoints or poses [V, 4, 4], base frame).
 
     restarts / roll_samples / lam / seed: see avr.robot.ik.solve_ik. With use_cache, a result
     for the same inputs is loaded from cache_dir instead of recomputed.
+
+    base_keepout (m): there is no collision model, so a camera closer than this to the base's
+    vertical axis (where it would sit in the base column / shoulder) is marked unreachable.
     """
     poses = _as_poses(viewpoints)
     options = dict(restarts=int(restarts), roll_samples=int(roll_samples), lam=float(lam),
-                   seed=int(seed), payload=arm.payload)
+                   seed=int(seed), payload=arm.payload, base_keepout=float(base_keepout))
     key = table_key(arm, poses, options)
     path = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     path = path / f"viewtable-{key}.npz"
@@ -87,7 +90,12 @@ def viewpoint_table(arm: Arm, viewpoints, *, restarts: int = 16, roll_samples: i
         with np.load(path) as z:
             return ViewpointTable(key=key, **{f: z[f] for f in _FIELDS})
     res = solve_ik(arm, poses, restarts=restarts, roll_samples=roll_samples, lam=lam, seed=seed)
-    table = ViewpointTable(q=res.q, reachable=res.reachable, j_m=res.j_m, j_e=res.j_e,
+    clear = np.linalg.norm(poses[:, :2, 3], axis=1) >= base_keepout                 # [V]
+    res = dataclasses.replace(res, **{
+        f.name: np.where(clear.reshape((-1,) + (1,) * (getattr(res, f.name).ndim - 1)),
+                         getattr(res, f.name), np.nan)
+        for f in dataclasses.fields(res) if f.name not in ("reachable", "candidates")})
+    table = ViewpointTable(q=res.q, reachable=res.reachable & clear, j_m=res.j_m, j_e=res.j_e,
                            manipulability=res.manipulability, gravity=res.gravity,
                            pos_err=res.pos_err, rot_err=res.rot_err, roll=res.roll,
                            positions=poses[:, :3, 3].copy(), key=key)

@@ -25,6 +25,8 @@ from flax import linen as nn
 from flax import serialization, struct
 
 ARCHS = {
+    # VGG-style CPU default: the first three VGG blocks with one conv each.
+    "vgg_tiny": (64, "M", 128, "M", 256, "M"),
     "vgg11": (64, "M", 128, "M", 256, 256, "M", 512, 512, "M", 512, 512, "M"),
     "vgg13": (64, 64, "M", 128, 128, "M", 256, 256, "M", 512, 512, "M", 512, 512, "M"),
     "vgg16": (64, 64, "M", 128, 128, "M", 256, 256, 256, "M", 512, 512, 512, "M",
@@ -34,7 +36,7 @@ ARCHS = {
 
 @dataclass(frozen=True)
 class ClassifierConfig:
-    arch: str = "vgg16"
+    arch: str = "vgg_tiny"      # "vgg16" is the paper's network
     width: int = 8              # conv width of the first block (64 = original VGG)
     dense: int = 64             # width of the two hidden dense layers (4096 = original VGG)
     input_size: int = 32        # images are resized to input_size x input_size (paper: 256)

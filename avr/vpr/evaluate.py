@@ -37,7 +37,7 @@ Array = jax.Array
 
 
 @struct.dataclass
-class TestDomain:
+class EpisodeDomain:
     """Test-domain observations of one workspace."""
     obs: Array          # [C, L] int32 discretised PDV of each frame
     log_pdv: Array      # [C, L, C] float32 log PDV of each frame
@@ -68,7 +68,7 @@ def _normalise(v):
     return jnp.where(s > 0, v / jnp.where(s > 0, s, 1.0), jnp.full_like(v, 1.0 / v.shape[-1]))
 
 
-def episode(planner: Planner, domain: TestDomain, route: Array, start: Array, hyp_start: Array,
+def episode(planner: Planner, domain: EpisodeDomain, route: Array, start: Array, hyp_start: Array,
             key: Array, *, method: str, route_length: int, cells: int, max_steps: int):
     """One test. route [], start [] (frame), hyp_start [H] (frames) -> (result dict, trace dict)."""
     num_c = domain.log_pdv.shape[-1]
@@ -126,7 +126,7 @@ def episode(planner: Planner, domain: TestDomain, route: Array, start: Array, hy
 
 
 @partial(jax.jit, static_argnames=("method", "route_length", "cells", "max_steps"))
-def run_tests(planner: Planner, domain: TestDomain, routes, starts, hyp_starts, keys, *,
+def run_tests(planner: Planner, domain: EpisodeDomain, routes, starts, hyp_starts, keys, *,
               method: str, route_length: int, cells: int, max_steps: int):
     """Vmapped over tests E: routes [E], starts [E], hyp_starts [E, H], keys [E, 2]."""
     fn = partial(episode, method=method, route_length=route_length, cells=cells, max_steps=max_steps)
@@ -135,7 +135,7 @@ def run_tests(planner: Planner, domain: TestDomain, routes, starts, hyp_starts, 
 
 
 @partial(jax.jit, static_argnames=("route_length", "cells", "max_steps"))
-def run_sweep(planners: Planner, domain: TestDomain, routes, starts, hyp_starts, keys, *,
+def run_sweep(planners: Planner, domain: EpisodeDomain, routes, starts, hyp_starts, keys, *,
               route_length: int, cells: int, max_steps: int):
     """Proposed method for M stacked planners (sweep points): hyp_starts [M, E, H], keys [M, E, 2]."""
     fn = partial(episode, method="proposed", route_length=route_length, cells=cells,

@@ -86,7 +86,9 @@ def choose(q: Array, mask: Array) -> Array:
 
 def grid_index(position: Array, route_length: int, cells: int) -> Array:
     """Nearest grid point (spacing L / G) of continuous positions (frames)."""
-    return jnp.clip(jnp.rint(position * cells / route_length), 0, cells).astype(jnp.int32)
+    # floor(z + 1/2), not rint: rint rounds halves to even, so rint(z + k) != rint(z) + k for odd
+    # k, and a move of k cells must shift the grid index by exactly k.
+    return jnp.clip(jnp.floor(position * cells / route_length + 0.5), 0, cells).astype(jnp.int32)
 
 
 def hypotheses_step(alphas, positions: Array, beliefs: Array, costs: Array, *, route_length: int,

@@ -64,7 +64,7 @@ def discretise(cfg: ObsConfig, pdv: np.ndarray, xp=np):
 
 def cell_of_frame(route_length: int, cells: int) -> np.ndarray:
     """[L] grid point nearest to each frame f (position f, grid spacing L / G)."""
-    return np.clip(np.rint(np.arange(route_length) * cells / route_length), 0, cells).astype(np.int64)
+    return np.clip(np.floor(np.arange(route_length) * cells / route_length + 0.5), 0, cells).astype(np.int64)
 
 
 def estimate_observation_model(cfg: ObsConfig, pdv: np.ndarray, cells: int) -> np.ndarray:

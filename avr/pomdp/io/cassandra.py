@@ -43,8 +43,6 @@ _MAX_NONZEROS = 40_000_000
 _MAX_DENSE = 200_000_000
 # Probabilities above 1 by more than this are rejected at the statement (rows are checked later).
 _PROB_TOL = ROW_SUM_TOL
-# Tokens longer than this are decoded one by one (names and numbers are far shorter).
-_MAX_FAST_TOKEN = 40
 
 
 # ---------------------------------------------------------------------------------------------
@@ -308,7 +306,8 @@ class _Cassandra:
     # ------------------------------------------------------------------ statements
     def statements(self):
         """Find statement keywords: the first token of a line followed by ':' (or `start
-        include|exclude :`). Sets kw_tok, kw_code, lines, body_start/body_end, body_tok/body_ntok."""
+        include|exclude :`). Sets kw_tok, kw_code, lines, body_start/body_end (byte offsets of
+        the text after the ':'), body_tok/body_ntok (its first token and token count)."""
         tok = self.tok
         m = tok.start.size
         line_first = np.ones(m, bool)
@@ -329,7 +328,9 @@ class _Cassandra:
             if word not in _KEYWORDS:
                 continue
             if next_colon[k]:
-                extra_tok.append(k); extra_code.append(_KEYWORDS.index(word)); extra_colon.append(k + 1)
+                extra_tok.append(k)
+                extra_code.append(_KEYWORDS.index(word))
+                extra_colon.append(k + 1)
             elif word == "start":
                 second = tok.text(k + 1)
                 if second in ("include", "exclude"):
@@ -379,7 +380,8 @@ class _Cassandra:
 
         A, S, O = self.sizes["action"], self.sizes["state"], self.sizes["observation"]
         if A * S * O > _MAX_DENSE:
-            raise self.error(i if i < n else -1, f"observation tensor A*S*O = {A * S * O} too large")
+            raise self.error(i if i < n else -1,
+                             f"observation tensor A*S*O = {A * S * O} too large")
         self.obs = np.zeros((A, S, O))
         self.obs_stmt = np.full((A, S), -1, dtype=np.int64)
         self.t_chunks = []

@@ -23,10 +23,29 @@ def format_float(value) -> str:
     return "0.0" if text in ("-0.0",) else text
 
 
+_SHORTEST_LIMIT = 50_000
+
+
+def _g9(value: float) -> str:
+    """'%.9g' (enough digits to read back the same float32) with a '.' always present."""
+    text = f"{value:.9g}"
+    if "." in text or "n" in text:        # nan / inf are caught by the model checks
+        return text
+    mant, e, exp = text.partition("e")
+    return f"{mant}.0{e}{exp}"
+
+
 def float_formatter(values):
-    """Format many floats fast: the distinct values are formatted once. Returns a list of str."""
+    """Format many floats fast: each distinct value is formatted once, as its shortest float32
+    text when there are few distinct values (model files), else with 9 significant digits
+    (alpha vectors: millions of distinct values; ~0.6 us each instead of ~3). Returns list of
+    str; every one reads back to the same float32 and holds a '.'."""
     import numpy as np
     values = np.asarray(values, dtype=np.float32).ravel()
     uniq, inverse = np.unique(values, return_inverse=True)
-    texts = np.array([format_float(v) for v in uniq], dtype=object)
+    if uniq.size <= _SHORTEST_LIMIT:
+        texts = [format_float(v) for v in uniq]
+    else:
+        texts = [_g9(v) for v in uniq.astype(np.float64).tolist()]
+    texts = np.array(texts, dtype=object)
     return texts[inverse].tolist()

@@ -625,6 +625,14 @@ class _Pomdpx:
             cfg = np.broadcast_to(cfg, prob.shape)
             if prob.size * kf > _MAX_SLOTS:
                 raise self.error(t.line, f"joint successor lists grow past {_MAX_SLOTS} slots")
+            if kf == 1:         # deterministic factor (most of them): no new slots
+                step = self.stride[id(var)] * top[:, 0][cfg]                # [A, S, K]
+                prob = prob * top_p[:, 0][cfg]
+                if var.observed:
+                    nx = nx + step
+                else:
+                    ny = ny + step
+                continue
             step = self.stride[id(var)] * top[cfg]                         # [A, S, K, kf]
             prob = (prob[..., None] * top_p[cfg]).reshape(A, S, -1)
             if var.observed:

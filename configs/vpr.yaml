@@ -1,0 +1,52 @@
+# Paper 1 (active VPR), full evaluation: as vpr_small.yaml with 2x supersampled renders, a wider
+# CNN, a finer grid (L/16), longer solves, 3 seeds and a 3 x 3 C_b x C_l sweep on every workspace.
+seed: 0
+workspaces: [0, 1, 2]
+scene:
+  num_routes: 4          # C place classes per workspace
+  route_length: 225      # L frames per route
+  image_size: 32
+  supersample: 2
+  difficulty: 1.0        # calibrated once for single-view test accuracy in 60-90 % (docs/vpr.md)
+domains:
+  classifier: late_spring   # NCLT 2012-05-26
+  planner: spring           # NCLT 2012-05-11
+  test: early_spring        # NCLT 2012-03-31
+classifier:
+  arch: vgg_tiny
+  width: 16
+  dense: 64
+  input_size: 32
+  epochs: 12
+  batch_size: 64
+  learning_rate: 0.003
+obs:
+  kind: top1_conf
+  edges: [0.6, 0.9]
+  prior_weight: 4.0
+task:
+  refine: 2              # grid of L/16 cells (17 viewpoints)
+  discount: 0.95
+costs:
+  reward_correct: 100.0  # C_r
+  penalty_wrong: 100.0   # C_f
+  image_cost: 5.0        # C_b
+  move_cost: 15.0        # C_l per L/8
+solver:
+  timeout: 30.0
+  precision: 0.5
+mht:
+  hypotheses: 5
+  spread: 14.0           # frames (L/16)
+eval:
+  starts: 45
+  spacing: 5
+  max_steps: 10
+  seeds: 3
+sweep:
+  image_cost: [0.0, 5.0, 20.0]
+  move_cost: [0.0, 15.0, 40.0]
+  workspaces: [0, 1, 2]
+  seeds: 3
+  timeout: 10.0
+plot_episodes: 4
