@@ -1,7 +1,7 @@
 # Paper 2, full evaluation: all 23 classes (276 hypotheses H(c, r), 148 after merging the yaws of
 # symmetric classes), the 160 x 120 D415-like camera, 10 noisy scans per (viewpoint, hypothesis)
 # for Pr(o | v, h), 5 runs per target (paper Tables I, II) plus a 50-run batch (DIR/runs50/).
-# The target stands at the table centre; two other objects stand beside it and are recognised
+# The target stands at the table centre; another object (a can) stands beside it and is recognised
 # too, object by object (objects.csv).
 seed: 0
 cache_dir: .cache/aor
@@ -25,7 +25,7 @@ training:
   scans: 10
 obs:
   yaw_bins: 4
-  laplace: 1.0
+  laplace: 0.2
 cost:
   wrong_class: 4.0
   orientation_weight: 1.0
@@ -35,7 +35,7 @@ proposed:
   lambda_m: 0.05
   lambda_e: 0.3
 solver:
-  timeout: 120.0
+  timeout: 60.0
   precision: 0.001
   discount: 0.99
   lookahead: true
@@ -52,4 +52,4 @@ eval:
   horizon: 12
   target_position: [0.0, 0.0]
   target_yaw_deg: 60.0
-  distractors: [[can, 0.05, 0.25, 0.0], [cereal_box, 0.05, -0.25, 30.0]]
+  distractors: [[can, 0.05, 0.25, 0.0]]

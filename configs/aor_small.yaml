@@ -19,10 +19,10 @@ robot:
   payload: hand+camera
   base: [-0.3, 0.0, 0.0]
 training:
-  scans: 4
+  scans: 6
 obs:
   yaw_bins: 4
-  laplace: 1.0
+  laplace: 0.2
 cost:
   wrong_class: 4.0
   orientation_weight: 1.0

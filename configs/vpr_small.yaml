@@ -7,7 +7,7 @@ scene:
   route_length: 225      # L frames per route
   image_size: 32
   supersample: 1
-  difficulty: 1.0        # calibrated once for single-view test accuracy in 60-90 % (docs/vpr.md)
+  difficulty: 0.5        # seasonal-shift knob, calibrated once for single-view test accuracy in 60-90 % (docs/vpr.md)
 domains:
   classifier: late_spring   # NCLT 2012-05-26
   planner: spring           # NCLT 2012-05-11
@@ -16,8 +16,8 @@ classifier:
   arch: vgg_tiny
   width: 8
   dense: 64
-  input_size: 32
-  epochs: 6
+  input_size: 24
+  epochs: 8
   batch_size: 64
   learning_rate: 0.003
 obs:
@@ -33,7 +33,7 @@ costs:
   image_cost: 5.0        # C_b
   move_cost: 15.0        # C_l per L/8
 solver:
-  timeout: 8.0
+  timeout: 30.0
   precision: 0.5
 mht:
   hypotheses: 5
@@ -48,5 +48,5 @@ sweep:
   move_cost: [2.0, 40.0]
   workspaces: [0]
   seeds: 1
-  timeout: 4.0
+  timeout: 10.0
 plot_episodes: 4

@@ -429,6 +429,8 @@ def main(argv=None) -> int:
             samples = prep["sample"]
         image_obs = estimate_observation_model(cfg.obs, prep["pdv"]["planner"], 8 * cfg.task.refine)
         image_obs_by_ws[ws], pdv_test_by_ws[ws] = image_obs, prep["pdv"]["test"]
+        np.savez_compressed(out / f"pdv_{name.lower()}.npz", image_obs=image_obs,
+                            **{f"pdv_{role}": p for role, p in prep["pdv"].items()})
         t0 = time.perf_counter()
         model, res, planner = build_planner(cfg, image_obs, cfg.costs, cfg.solver.timeout, cfg.seed)
         solve_s = time.perf_counter() - t0

@@ -133,6 +133,49 @@ def test_tiger_names_matrix_identity_uniform(tmp_path):
     assert m.discount == pytest.approx(0.95)
 
 
+def test_vectorised_number_and_name_decoding_matches_python():
+    """The column decoders (exact mantissa / 10^k floats, hashed names) against float() and a
+    dict, on awkward tokens."""
+    from avr.pomdp.io.cassandra import _Lookup, _parse_numbers, _Tokens
+    rng = np.random.default_rng(2)
+    floats = ["0", "1", "1.", ".5", "-.5", "+0.25", "0.1", "0.3", "12345678901234.5",
+              "0.000001", "1e-3", "2.5E+2", "-0", "007.50", "0.12345678901234567",
+              "999999999999999", "3.141592653589793"]
+    floats += [repr(float(v)) for v in rng.normal(size=50) * 10.0 ** rng.integers(-8, 8, 50)]
+    floats += [f"{v:.6f}" for v in rng.random(50)]
+    bad = ["x", "1.2.3", "--1", "+", ".", "1-2", "0x10", "1e", "e5"]
+    toks = floats + bad
+    tok = _Tokens((" ".join(toks) + "\n").encode())
+    vals, isbad = _parse_numbers(tok, np.arange(len(toks)))
+    for t, v, b in zip(toks, vals, isbad):
+        if t in bad:
+            assert b, t
+        else:
+            assert not b and v == float(t), (t, v, float(t))
+    names = tuple(f"n{k}x" for k in range(300)) + ("a", "ab", "abc", "b-c_d")
+    look = _Lookup(names, len(names))
+    queries = ["n0x", "n299x", "ab", "abc", "a", "b-c_d", "n300x", "n0", "abcd", "*", "5",
+               "303", "304", "0005"]
+    tok = _Tokens((" ".join(queries)).encode())
+    got = look(tok, np.arange(len(queries))).tolist()
+    ref = {n: k for k, n in enumerate(names)}
+    want = [ref.get(q, -1 if q == "*" else (int(q) if q.isdigit() and int(q) < len(names)
+                                            else -2)) for q in queries]
+    assert got == want
+
+
+def test_float_text_reads_back_the_same_float32():
+    from avr.pomdp.io.errors import float_formatter
+    rng = np.random.default_rng(4)
+    few = np.round(rng.random(1000), 4).astype(np.float32)          # shortest-text path
+    many = (rng.normal(size=60_000) * 10.0 ** rng.integers(-9, 9, 60_000)).astype(np.float32)
+    many[:4] = [1e10, -1e-7, 3.0, 0.0]                              # '%.9g' path
+    for v in (few, many):
+        text = float_formatter(v)
+        assert all("." in t for t in text)
+        np.testing.assert_array_equal(np.array(text, np.float64).astype(np.float32), v)
+
+
 def test_crlf_tabs_and_trailing_comments(tmp_path):
     plain = read_pomdp(write(tmp_path, "a.pomdp", TIGER))
     text = TIGER.replace("\n", "  # note: T: O: R: in a comment\n").replace(" : ", "\t:\t")

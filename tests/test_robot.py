@@ -67,6 +67,15 @@ def potential_energy(q):
     return G0 * float(np.dot(MASS_REF, z))
 
 
+def potential_energy_hand_camera(q):
+    """U(q) with the Franka Hand (0.73 kg, CoM (-0.01, 0, 0.03) in the hand frame, -45 deg about
+    the flange z; fingers 2 x 0.015 kg at z = 0.0584, panda.md) and the D415 (72 g at the mount)."""
+    hand = dh_frames(q)[-1] @ _trans(0, 0, FLANGE_REF) @ _rz(-np.pi / 4)
+    parts = [(0.73, (-0.01, 0.0, 0.03)), (0.015, (0, 0, 0.0584)), (0.015, (0, 0, 0.0584)),
+             (mjcf.CAMERA_MASS, tuple(mjcf.CAMERA_IN_HAND))]
+    return potential_energy(q) + G0 * sum(m * (hand @ np.append(c, 1.0))[2] for m, c in parts)
+
+
 def central_diff(fn, q, h=1e-5):
     cols = []
     for j in range(7):
@@ -148,6 +157,22 @@ def test_gravity_is_gradient_of_published_potential(terms_none, qs):
     """g(q) = dU/dq with U from the published DH table and Gaz et al. masses / CoMs (NumPy)."""
     grad = np.array([central_diff(lambda x: np.array(potential_energy(x)), q) for q in qs])
     np.testing.assert_allclose(terms_none.gravity, grad, atol=GRAVITY_ATOL)
+
+
+def test_payload_gravity_is_gradient_of_potential(terms_cam, qs):
+    """hand+camera: g(q) = dU/dq with the hand, fingers and camera added to the NumPy potential."""
+    grad = np.array([central_diff(lambda x: np.array(potential_energy_hand_camera(x)), q)
+                     for q in qs])
+    np.testing.assert_allclose(terms_cam.gravity, grad, atol=GRAVITY_ATOL)
+
+
+@pytest.mark.parametrize("payload, extra", [("none", 0.0), ("hand", 0.76),
+                                            ("hand+camera", 0.832)])
+def test_payload_masses(payload, extra):
+    """Total mass = links 0..7 (Gaz et al.) + hand 0.73 + fingers 2 x 0.015 (+ camera 0.072)."""
+    import mujoco
+    model = mujoco.MjModel.from_xml_string(robot.panda_mjcf(payload))
+    assert model.body_subtreemass[0] == pytest.approx(0.629769 + sum(MASS_REF) + extra, abs=1e-9)
 
 
 def test_fk_and_jacobian_against_dh_finite_differences(terms_cam, qs):
@@ -318,6 +343,10 @@ def test_trajectory_energy_is_potential_difference(arm_none):
     assert w == pytest.approx(du, rel=1e-3)
     positive = robot.trajectory_energy(arm_none, q0, q1, duration=1.5, steps=801, mode="positive")
     assert positive >= max(w, 0.0)
+    pair = robot.pairwise_trajectory_energy(arm_none, np.stack([q0, q1, np.full(7, np.nan)]),
+                                            duration=1.5, steps=801)
+    assert pair[0, 1] == pytest.approx(w, rel=1e-9) and pair[1, 0] == pytest.approx(-w, rel=1e-3)
+    assert pair[0, 0] == 0.0 and np.isnan(pair[2]).all() and np.isnan(pair[:, 2]).all()
 
 
 def test_one_compiled_program_for_any_batch(arm_cam, qs):

@@ -54,6 +54,9 @@ FILL_RATIO = 0.75
 # pruning (and exceeds PRUNE_MIN): a backup's cost is linear in the number of stored vectors.
 PRUNE_GROWTH = 1.5
 PRUNE_MIN = 64
+# A flat POMDP is solved as the MOMDP of its observed blocks when the largest block is at least
+# this many times smaller than the state space.
+BLOCK_GAIN = 4
 
 
 @struct.dataclass
@@ -496,10 +499,11 @@ def observed_blocks(model: POMDP):
         k_sorted, n_sorted = key[order], n_l[order]
         start = np.r_[True, k_sorted[1:] != k_sorted[:-1]]
         head = n_sorted[np.maximum.accumulate(np.where(start, np.arange(len(start)), 0))]
-        rows = np.concatenate([label, n_sorted])
-        cols = np.concatenate([np.arange(s_n), head])
-        rows = np.concatenate([rows, label[n_sorted]])
-        cols = np.concatenate([cols, n_sorted])
+        # Edges: each state to its block's representative (the current partition), and each
+        # successor to the first successor of its (block, a, o) group. Nodes are states only.
+        _, rep_idx, inv = np.unique(label, return_index=True, return_inverse=True)
+        rows = np.concatenate([np.arange(s_n), n_sorted])
+        cols = np.concatenate([rep_idx[inv.reshape(-1)], head])
         g = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(s_n, s_n))
         count, comp = connected_components(g, directed=False)
         label = comp
@@ -575,7 +579,10 @@ def solve(model, *, timeout: float = 60.0, precision: float = 1e-3,
     flat_map = None
     if isinstance(model, POMDP):
         block, index, sizes = observed_blocks(model)
-        if len(sizes) > 1 and int(np.max(sizes)) < model.num_states:
+        # Worth it only where the padded blocks are much smaller than the flat state space
+        # (Hallway's blocks are 56 states + 4 goal singletons: no gain, and it loses the dense path).
+        if len(sizes) > 1 and BLOCK_GAIN * int(np.max(sizes)) <= model.num_states and \
+                len(sizes) * int(np.max(sizes)) <= 2 * model.num_states:
             flat_map = (block, index, model.num_states)
             model = blocks_to_momdp(model, block, index, sizes)
         else:

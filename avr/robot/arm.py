@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 from typing import NamedTuple
 
 import numpy as np
@@ -67,6 +68,18 @@ class Arm:
         return mjcf.panda_mjcf(self.payload)
 
 
+def _enable_compile_cache() -> None:
+    """Turn on JAX's persistent compilation cache (.cache/jax under the working directory, or
+    $AVR_JAX_CACHE) unless the caller already chose one: an MJX compile of the arm takes tens of
+    seconds on CPU, a cache hit a second or two."""
+    import jax
+    if jax.config.jax_compilation_cache_dir:
+        return
+    path = os.environ.get("AVR_JAX_CACHE", os.path.join(os.getcwd(), ".cache", "jax"))
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
 def _default_batching() -> tuple[int, str]:
     import jax
     if jax.default_backend() == "cpu":
@@ -80,12 +93,14 @@ def load_panda(payload: str = "hand+camera", *, chunk: int | None = None,
     """The arm with payload "none" | "hand" | "hand+camera" (see avr.robot.mjcf).
 
     chunk / batch_mode: configurations per compiled call and "map" | "vmap" (defaults: 8 and map
-    on CPU, 4096 and vmap on an accelerator).
+    on CPU, 4096 and vmap on an accelerator). Enables JAX's persistent compilation cache if the
+    caller has not configured one (see _enable_compile_cache).
     """
     import mujoco
     from mujoco import mjx
     if payload not in mjcf.PAYLOADS:
         raise ValueError(f"load_panda: payload={payload!r}, expected one of {mjcf.PAYLOADS}")
+    _enable_compile_cache()
     d_chunk, d_mode = _default_batching()
     chunk = d_chunk if chunk is None else int(chunk)
     batch_mode = d_mode if batch_mode is None else batch_mode

@@ -69,3 +69,19 @@ def energy_cost(arm: Arm, q_from, q_to, *, duration: float = 2.0, steps: int = 2
     g = gravity_torque(arm, q_to)
     return float(np.sum(np.asarray(g, np.float64) ** 2)) + trajectory_energy(
         arm, q_from, q_to, duration=duration, steps=steps, mode=mode)
+
+
+def pairwise_trajectory_energy(arm: Arm, qs, *, duration: float = 2.0, steps: int = 101,
+                               mode: str = "signed") -> np.ndarray:
+    """W[i, j] of the move qs[i] -> qs[j] for qs [V, 7] -> [V, V] (J); NaN rows/columns where q
+    is NaN (unreachable viewpoints in a ViewpointTable), 0 on the diagonal."""
+    qs = np.asarray(qs, np.float64)
+    if qs.ndim != 2 or qs.shape[1] != 7:
+        raise ValueError(f"pairwise_trajectory_energy: qs has shape {qs.shape}, expected [V, 7]")
+    ok = np.all(np.isfinite(qs), axis=1)
+    out = np.full((len(qs), len(qs)), np.nan)
+    for i in np.flatnonzero(ok):
+        for j in np.flatnonzero(ok):
+            out[i, j] = 0.0 if i == j else trajectory_energy(
+                arm, qs[i], qs[j], duration=duration, steps=steps, mode=mode)
+    return out

@@ -30,6 +30,12 @@ from avr.pomdp.io.errors import ParseError, float_formatter, format_float
 from avr.pomdp.model import ROW_SUM_TOL, ModelError, POMDP, make_pomdp, to_flat
 
 _NAME = re.compile(r"^[A-Za-z][^\s:#*]*$")
+# What the writer emits as names: the STRING token of Cassandra's lexer (as in SARSOP's parser);
+# other names are replaced by 0-based numbers.
+_LEX_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_\-]*$")
+_RESERVED = frozenset({"discount", "values", "states", "actions", "observations", "start",
+                       "include", "exclude", "reward", "cost", "identity", "uniform", "T", "O",
+                       "R", "E"})
 _KEYWORDS = ("discount", "values", "states", "actions", "observations", "start")
 _KW_NAMES = dict(enumerate(_KEYWORDS + ("start include", "start exclude")))
 _KW_NAMES.update({ord("T"): "T", ord("O"): "O", ord("R"): "R"})
@@ -161,17 +167,16 @@ class _Lookup:
         todo = np.flatnonzero(out == -2)
         if not todo.size:
             return out
-        if self.table is not None and int(length[todo].max()) <= self.table[2].shape[1]:
+        if self.table is not None:
             hashes, order, names_mat = self.table
             width = names_mat.shape[1]
+            todo = todo[length[todo] <= width]      # longer tokens are no name: stay -2
             mat = tok.matrix(ids[todo], width)
             h = _hash_rows(mat)
             pos = np.minimum(np.searchsorted(hashes, h), hashes.size - 1)
             cand = order[pos]
             ok = (hashes[pos] == h) & (names_mat[cand] == mat).all(1)
             out[todo[ok]] = cand[ok]
-            todo = todo[~ok]
-            # tokens longer than every name, or unknown, stay -2
         else:
             for j in todo.tolist():
                 out[j] = self.dict.get(tok.text(int(ids[j])), -2)
@@ -884,7 +889,8 @@ def read_pomdp(path) -> POMDP:
 
 def _names_ok(names, count) -> bool:
     return (len(names) == count and len(set(names)) == count
-            and all(isinstance(n, str) and _NAME.match(n) for n in names))
+            and all(isinstance(n, str) and _LEX_NAME.match(n) and n not in _RESERVED
+                    for n in names))
 
 
 def write_pomdp(model, path) -> None:

@@ -529,9 +529,18 @@ class _Pomdpx:
     def config(self, t: _Table, values):
         """Flat row index of t's parent configuration; values(name) gives each parent's value
         array (all broadcastable). Returns the broadcast index array."""
+        # idx = sum_p value_p * stride_p (row-major over the parents). Terms of one shape are
+        # summed first, so e.g. 13 parents over [1, S] and one over [A, 1] cost one [A, S] add
+        # instead of thirteen.
+        sizes = [self.refs[p][1].size for p in t.parents]
+        strides = [math.prod(sizes[i + 1:]) for i in range(len(sizes))]
+        groups = {}
+        for p, stride in zip(t.parents, strides):
+            v = np.asarray(values(p))
+            groups[v.shape] = groups.get(v.shape, 0) + v * stride
         idx = 0
-        for p in t.parents:
-            idx = idx * self.refs[p][1].size + values(p)
+        for shape in sorted(groups, key=math.prod):
+            idx = idx + groups[shape]
         return idx
 
     # ------------------------------------------------------------------ assembly
