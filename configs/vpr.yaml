@@ -1,5 +1,5 @@
-# Paper 1 (active VPR), full evaluation: as vpr_small.yaml with 2x supersampled renders, a wider
-# CNN, a finer grid (L/16), longer solves, 3 seeds and a 3 x 3 C_b x C_l sweep on every workspace.
+# Paper 1 (active VPR), full evaluation: as vpr_small.yaml with 2x supersampled 32 px renders, a wider
+# CNN, a finer grid (L/16), 3 evaluation seeds and a 3 x 3 C_b x C_l sweep on every workspace.
 seed: 0
 workspaces: [0, 1, 2]
 scene:
@@ -7,7 +7,7 @@ scene:
   route_length: 225      # L frames per route
   image_size: 32
   supersample: 2
-  difficulty: 1.0        # calibrated once for single-view test accuracy in 60-90 % (docs/vpr.md)
+  difficulty: 0.3        # seasonal-shift knob, calibrated once for single-view test accuracy in 60-90 % (docs/vpr.md)
 domains:
   classifier: late_spring   # NCLT 2012-05-26
   planner: spring           # NCLT 2012-05-11
@@ -47,6 +47,6 @@ sweep:
   image_cost: [0.0, 5.0, 20.0]
   move_cost: [0.0, 15.0, 40.0]
   workspaces: [0, 1, 2]
-  seeds: 3
+  seeds: 1
   timeout: 10.0
 plot_episodes: 4

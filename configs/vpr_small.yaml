@@ -7,7 +7,7 @@ scene:
   route_length: 225      # L frames per route
   image_size: 32
   supersample: 1
-  difficulty: 0.5        # seasonal-shift knob, calibrated once for single-view test accuracy in 60-90 % (docs/vpr.md)
+  difficulty: 0.3        # seasonal-shift knob, calibrated once for single-view test accuracy in 60-90 % (docs/vpr.md)
 domains:
   classifier: late_spring   # NCLT 2012-05-26
   planner: spring           # NCLT 2012-05-11
@@ -17,7 +17,7 @@ classifier:
   width: 8
   dense: 64
   input_size: 24
-  epochs: 8
+  epochs: 10
   batch_size: 64
   learning_rate: 0.003
 obs:

@@ -79,6 +79,15 @@ class SweepConfig:
 
 
 @dataclass(frozen=True)
+class NCLTConfig:
+    root: str = ""                           # empty: synthetic images; else an NCLT root folder
+    camera: int = 5
+    starts_m: tuple = (0.0, 700.0, 1400.0)   # workspace k starts this far along the trajectory
+    length_m: float = 600.0                  # and covers this travel distance (C equal routes)
+    sessions: tuple = ("2012-05-26", "2012-05-11", "2012-03-31")   # classifier, planner, test
+
+
+@dataclass(frozen=True)
 class Config:
     seed: int = 0
     workspaces: tuple = (0, 1, 2)
@@ -92,6 +101,7 @@ class Config:
     mht: MHTConfig = field(default_factory=MHTConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     sweep: SweepConfig = field(default_factory=SweepConfig)
+    nclt: NCLTConfig = field(default_factory=NCLTConfig)
     plot_episodes: int = 4
     cache_dir: str = ".cache/vpr"
 
@@ -189,8 +199,20 @@ def prepare_workspace(cfg: Config, workspace: int, out: Path) -> dict:
     from avr.vpr.classifier import predict_pdv, preprocess, save_checkpoint, train_classifier
     sc = cfg.scene
     k, length = sc.num_routes, sc.route_length
-    imgs = {role: render_cached(cfg, workspace, getattr(cfg.domains, role))
-            for role in ("classifier", "planner", "test")}
+    roles = ("classifier", "planner", "test")
+    if cfg.nclt.root:
+        from avr.vpr.nclt import load_workspace
+        if workspace >= len(cfg.nclt.starts_m):
+            raise ConfigError(f"nclt.starts_m has no entry for workspace {workspace}")
+        imgs = {}
+        for role, session in zip(roles, cfg.nclt.sessions):
+            with _bar(k * length, f"load ws{workspace + 1} {session}") as bar:
+                imgs[role] = load_workspace(cfg.nclt.root, session, camera=cfg.nclt.camera,
+                                            num_routes=k, route_length=length, size=sc.image_size,
+                                            start_m=cfg.nclt.starts_m[workspace],
+                                            length_m=cfg.nclt.length_m, progress=bar.update)[0]
+    else:
+        imgs = {role: render_cached(cfg, workspace, getattr(cfg.domains, role)) for role in roles}
     flat = lambda a: preprocess(a.reshape((-1,) + a.shape[2:]), cfg.classifier.input_size)
     labels = np.repeat(np.arange(k), length)
     t0 = time.perf_counter()

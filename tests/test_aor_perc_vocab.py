@@ -87,6 +87,13 @@ def test_rotated_object_ranks_the_right_hypothesis(rec):
     assert h[0] == objects.hypothesis_index(mug, 3) and dist[0] < 1e-6
     c, yaw_hat = rec.classify(ob, az)
     assert c == mug and np.isclose(yaw_hat, yaw)
+    # rank and classify agree with a brute-force pass over the documents
+    dist_docs = rec.distances(ob)
+    for hh, dd in zip(h[:6], dist[:6]):
+        cls, r = divmod(int(hh), 12)
+        r_docs = np.round(np.mod(az - rec.doc_azimuth, 2 * np.pi) / np.deg2rad(30)).astype(int) % 12
+        match = (rec.doc_labels[:, 0] == cls) & ((r_docs == r) | objects.catalogue()[cls].symmetric)
+        assert np.isclose(dd, dist_docs[match].min())
     # symmetric classes: all 12 yaws share one distance
     hd = rec.hypothesis_distances(ob, az)
     b = objects.class_index("bottle")

@@ -16,8 +16,7 @@ SUM_TOL = 1e-3
 MC_SIGMAS = 4.0
 
 
-def tiger():
-    """The tiger problem, built by hand (independent of the file parser)."""
+def _tiger_arrays():
     t = np.zeros((3, 2, 2))
     t[0] = np.eye(2)
     t[1:] = 0.5
@@ -25,7 +24,12 @@ def tiger():
     o[0] = [[0.85, 0.15], [0.15, 0.85]]
     o[1:] = 0.5
     r = np.array([[-1.0, -1.0], [-100.0, 10.0], [10.0, -100.0]])
-    return make_pomdp(t, o, r, GAMMA, np.array([0.5, 0.5]))
+    return t, o, r
+
+
+def tiger():
+    """The tiger problem, built by hand (independent of the file parser)."""
+    return make_pomdp(*_tiger_arrays(), GAMMA, np.array([0.5, 0.5]))
 
 
 def tiger_threshold_policy():
@@ -142,76 +146,95 @@ def np_rollout_same_keys(model, act, key, horizon):
 
 
 # ---- tests ----------------------------------------------------------------------------------
+# Every rollout below uses the same (episodes, horizon) per model so that the jitted rollout
+# compiles once per (model, greedy/lookahead) and the tests share it (compiling dominates).
+EPISODES, HORIZON = 20000, 6
+# Episodes checked one by one against the Python loop (which is slow).
+SAME_KEY_EPISODES = 12
 
-@pytest.mark.parametrize("problem, lookahead", [("tiger", False), ("momdp", True)])
-def test_rollouts_equal_numpy_loop_with_same_keys(problem, lookahead):
-    if problem == "tiger":
-        model, alphas = tiger(), tiger_threshold_policy()
-    else:
-        model, alphas = tiny_momdp()
+
+def listen_policy():
+    """Always listen, padded with two never-chosen vectors to the threshold policy's shape."""
+    return AlphaVectors(values=np.array([[-20.0, -20.0], [-1e3, -1e3], [-1e3, -1e3]], np.float32),
+                        action=np.array([0, 1, 2], np.int32), x=np.zeros(3, np.int32))
+
+
+def problem(name):
+    return (tiger(), tiger_threshold_policy()) if name == "tiger" else tiny_momdp()
+
+
+def returns_of(model, alphas, seed, lookahead=False):
+    return episode_returns(model, alphas, jax.random.PRNGKey(seed), episodes=EPISODES,
+                           horizon=HORIZON, lookahead=lookahead)
+
+
+@pytest.mark.parametrize("name, lookahead", [("tiger", False), ("momdp", True)])
+def test_rollouts_equal_numpy_loop_with_same_keys(name, lookahead):
+    model, alphas = problem(name)
     m = as_momdp(model)
     act = np_lookahead(m, alphas) if lookahead else np_greedy(m, alphas)
-    key, episodes, horizon = jax.random.PRNGKey(21), 12, 9
-    returns = episode_returns(model, alphas, key, episodes=episodes, horizon=horizon,
-                              lookahead=lookahead)
-    keys = jax.random.split(key, episodes)
-    ref = np.array([np_rollout_same_keys(model, act, keys[i], horizon) for i in range(episodes)])
+    returns = returns_of(model, alphas, 21, lookahead)
+    keys = jax.random.split(jax.random.PRNGKey(21), EPISODES)
+    ref = np.array([np_rollout_same_keys(model, act, keys[i], HORIZON)
+                    for i in range(SAME_KEY_EPISODES)])
     assert len(np.unique(np.round(ref, 6))) > 3          # the episodes really differ
-    np.testing.assert_allclose(returns, ref, rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(returns[:SAME_KEY_EPISODES], ref, rtol=1e-5, atol=1e-3)
 
 
 def test_always_listen_tiger_matches_closed_form():
-    listen = AlphaVectors(values=np.full((1, 2), -1 / (1 - GAMMA), np.float32),
-                          action=np.zeros(1, np.int32), x=np.zeros(1, np.int32))
-    horizon = 100
-    result = simulate(tiger(), listen, jax.random.PRNGKey(0), episodes=64, horizon=horizon)
-    exact = -(1 - GAMMA ** horizon) / (1 - GAMMA)
-    assert result["mean"] == pytest.approx(exact, abs=SUM_TOL)
+    returns = returns_of(tiger(), listen_policy(), 0)
+    exact = -(1 - GAMMA ** HORIZON) / (1 - GAMMA)
+    np.testing.assert_allclose(returns, exact, atol=SUM_TOL)
+    result = summarise(returns)
     assert result["std"] == pytest.approx(0.0, abs=SUM_TOL)
-    assert result["episodes"] == 64
+    assert result["ci_low"] == pytest.approx(exact, abs=SUM_TOL)
 
 
-@pytest.mark.parametrize("lookahead", [False, True])
-def test_tiger_threshold_policy_matches_exact_evaluation(lookahead):
-    model, alphas = tiger(), tiger_threshold_policy()
-    horizon = 7
-    act = np_lookahead(as_momdp(model), alphas) if lookahead else np_greedy(as_momdp(model), alphas)
-    exact = exact_return(model, act, horizon)
-    result = simulate(model, alphas, jax.random.PRNGKey(1), episodes=20000, horizon=horizon,
+@pytest.mark.parametrize("name, lookahead", [("tiger", False), ("tiger", True),
+                                             ("momdp", False), ("momdp", True)])
+def test_mean_return_matches_exact_evaluation(name, lookahead):
+    model, alphas = problem(name)
+    m = as_momdp(model)
+    act = np_lookahead(m, alphas) if lookahead else np_greedy(m, alphas)
+    exact = exact_return(model, act, HORIZON)
+    result = simulate(model, alphas, jax.random.PRNGKey(1), episodes=EPISODES, horizon=HORIZON,
                       lookahead=lookahead)
     se = result["std"] / np.sqrt(result["episodes"])
-    assert result["std"] > 1.0                      # the policy is genuinely stochastic
+    assert result["episodes"] == EPISODES
+    assert result["std"] > 0.5                      # the policy is genuinely stochastic
     assert abs(result["mean"] - exact) < MC_SIGMAS * se, (result, exact)
+    assert result["ci_low"] < result["mean"] < result["ci_high"]
+    assert result["ci_high"] - result["mean"] == pytest.approx(Z_95 * se)
 
 
-@pytest.mark.parametrize("lookahead", [False, True])
-def test_tiny_momdp_matches_exact_evaluation(lookahead):
-    model, alphas = tiny_momdp()
-    horizon = 6
-    act = np_lookahead(model, alphas) if lookahead else np_greedy(model, alphas)
-    exact = exact_return(model, act, horizon)
-    result = simulate(model, alphas, jax.random.PRNGKey(2), episodes=20000, horizon=horizon,
-                      lookahead=lookahead)
-    se = result["std"] / np.sqrt(result["episodes"])
-    assert se > 0
-    assert abs(result["mean"] - exact) < MC_SIGMAS * se, (result, exact)
+def test_tiger_threshold_policy_by_hand():
+    # Listen until two net hearings on one side (b > 10/11), then open the other door. In 2
+    # steps it only listens: -1 - 0.95 every episode.  In 3 steps it opens at t = 2 after two
+    # equal hearings (p = 0.85^2 + 0.15^2 = 0.745), winning 10 with probability 0.85^2 / 0.745.
+    model, alphas = problem("tiger")
+    two = episode_returns(model, alphas, jax.random.PRNGKey(0), episodes=100, horizon=2)
+    np.testing.assert_allclose(two, -1.95, atol=1e-5)
+    p_same = 0.85 ** 2 + 0.15 ** 2
+    p_right = 0.85 ** 2 / p_same
+    exact3 = -1.95 + GAMMA ** 2 * (p_same * (10 * p_right - 100 * (1 - p_right)) - (1 - p_same))
+    assert exact_return(model, np_greedy(as_momdp(model), alphas), 3) == pytest.approx(exact3)
 
 
 def test_keys_are_consumed_and_runs_are_reproducible():
-    model, alphas = tiger(), tiger_threshold_policy()
-    r1 = episode_returns(model, alphas, jax.random.PRNGKey(3), episodes=200, horizon=20)
-    r2 = episode_returns(model, alphas, jax.random.PRNGKey(3), episodes=200, horizon=20)
-    r3 = episode_returns(model, alphas, jax.random.PRNGKey(4), episodes=200, horizon=20)
+    model, alphas = problem("tiger")
+    r1, r2, r3 = returns_of(model, alphas, 3), returns_of(model, alphas, 3), returns_of(model, alphas, 4)
     np.testing.assert_array_equal(r1, r2)
     assert not np.array_equal(r1, r3)
     assert len(np.unique(r1)) > 5                    # episodes are not copies of one another
 
 
 def test_second_call_does_not_recompile():
-    model, alphas = tiger(), tiger_threshold_policy()
-    episode_returns(model, alphas, jax.random.PRNGKey(5), episodes=50, horizon=10)
+    model, alphas = problem("tiger")
+    returns_of(model, alphas, 5)
     before = _rollouts._cache_size()
-    episode_returns(model, alphas, jax.random.PRNGKey(6), episodes=50, horizon=10)
+    returns_of(model, alphas, 6)
+    returns_of(make_pomdp(*_tiger_arrays(), GAMMA, np.array([0.5, 0.5]),
+                          state_names=("l", "r")), alphas, 7)       # names are not jit keys
     assert _rollouts._cache_size() == before
 
 
@@ -233,8 +256,8 @@ def test_policy_of_wrong_length_is_rejected():
 def test_chunked_rollouts_equal_one_batch():
     from avr.pomdp.policy import prepare_policy
     model, alphas = tiny_momdp()
+    whole = returns_of(model, alphas, 7, lookahead=True)        # one vmapped batch
     momdp, policy = as_momdp(model), prepare_policy(model, alphas)
-    key = jax.random.PRNGKey(7)
-    whole = _rollouts(momdp, policy, key, episodes=30, horizon=8, lookahead=True, batch_size=30)
-    chunks = _rollouts(momdp, policy, key, episodes=30, horizon=8, lookahead=True, batch_size=7)
-    np.testing.assert_allclose(np.asarray(chunks), np.asarray(whole), rtol=1e-6, atol=1e-6)
+    chunks = _rollouts(momdp, policy, jax.random.PRNGKey(7), episodes=EPISODES, horizon=HORIZON,
+                       lookahead=True, batch_size=7)              # lax.map over chunks of 7
+    np.testing.assert_allclose(np.asarray(chunks), whole, rtol=1e-6, atol=1e-6)

@@ -245,28 +245,26 @@ def test_tiger_reaches_sarsop_and_grid_bracket():
     model = tiger(0.95)
     grid_lo, grid_up = grid_bracket(model)
     assert grid_up - grid_lo < 0.05 and 19.3 < grid_lo <= grid_up < 19.45
-    res = solve(model, timeout=45, precision=1e-3)
+    res = solve(model, timeout=120, precision=1e-3)
     assert res.lower <= res.upper
     assert res.lower <= grid_up + 1e-3 and res.upper >= grid_lo - 1e-3
-    # SARSOP 19.3711 / 19.3721; the timeout is generous for a loaded CI machine, where the
-    # final gap may stay above the precision
-    assert abs(res.lower - 19.3711) < 0.005
-    assert res.upper - res.lower < 0.1
+    # SARSOP 19.3711 / 19.3721 (the timeout is only a guard: it stops at the precision)
+    assert abs(res.lower - 19.3711) < 0.002
+    assert res.upper - res.lower <= 1e-3 + 1e-6
     _check_history(res)
     # the returned vectors are the lower bound at b0
     assert np.isclose(np.max(np.asarray(res.alphas.values) @ np.asarray(model.initial_belief)),
                       res.lower, atol=1e-4)
 
 
-def test_random_pomdp_against_exact_vi():
-    model = random_pomdp(4)
-    h = 40
-    v_exact = float(np.max(exact_vi(model, h) @ np.asarray(model.initial_belief)))
-    err = vi_error(model, h) + 1e-4
-    res = solve(model, timeout=30, precision=1e-3)
-    assert res.lower <= v_exact + err
-    assert res.upper >= v_exact - err
-    assert abs(res.lower - v_exact) <= 1e-2 + err
+def test_random_two_state_pomdp_against_grid_bracket():
+    """Same shapes and discount as Tiger, so the solver's compiled round is reused."""
+    model = random_pomdp(4, s=2, a=3, o=2, discount=0.95, sparsity=0.0)
+    grid_lo, grid_up = grid_bracket(model)
+    assert grid_up - grid_lo < 0.05
+    res = solve(model, timeout=120, precision=1e-2)
+    assert res.lower <= grid_up + 1e-3 and res.upper >= grid_lo - 1e-3
+    assert res.lower >= grid_lo - 0.02 and res.upper <= grid_up + 0.02
     _check_history(res)
 
 
@@ -280,9 +278,9 @@ def test_momdp_against_exact_vi_of_flat_equivalent(monkeypatch):
     h = 40
     v_exact = float(np.max(exact_vi(flat, h) @ np.asarray(flat.initial_belief)))
     err = vi_error(flat, h) + 1e-4
-    res = solve(m, timeout=30, precision=1e-3, trials=2, depth=8)
+    res = solve(m, timeout=240, precision=1e-3, trials=2, depth=8)
     assert res.lower <= v_exact + err and res.upper >= v_exact - err
-    assert abs(res.lower - v_exact) <= 1e-2 + err
+    assert abs(res.lower - v_exact) <= 1e-3 + err
     _check_history(res)
     caps = [h["capacity"] for h in res.history]
     assert caps[-1][0] > caps[0][0] or caps[-1][1] > caps[0][1], "buffers never grew"

@@ -13,7 +13,8 @@ from avr.robot.viewpoints import DEFAULT_CENTRE, Viewpoints, hemisphere_viewpoin
 __all__ = [
     "Arm", "ArmTerms", "JointError", "arm_terms", "arm_terms_single", "camera_pose", "cost_terms",
     "cost_terms_from", "gravity_torque", "in_limits", "jacobian", "load_panda", "manipulability",
-    "validate_q", "energy_cost", "pairwise_trajectory_energy", "trajectory_energy", "IKResult", "panda_urdf", "pk_chain",
+    "validate_q", "energy_cost", "pairwise_trajectory_energy", "trajectory_energy", "IKResult",
+    "panda_urdf", "pk_chain",
     "solve_ik", "PAYLOADS", "Q_MAX", "Q_MIN", "panda_mjcf", "ViewpointTable", "viewpoint_table",
     "DEFAULT_CENTRE", "Viewpoints", "hemisphere_viewpoints",
 ]

@@ -6,7 +6,7 @@ program per arm (fixed chunk of configurations, padded), and slice what they nee
 
     arm = load_panda("hand+camera")
     g = gravity_torque(arm, q)            # q [7] or [Q, 7] -> [7] or [Q, 7]   (N m)
-    J = jacobian(arm, q)                  # -> [..., 6, 7]  rows: linear (3), angular (3), world axes
+    J = jacobian(arm, q)                  # -> [..., 6, 7]  rows linear (3), angular (3); world
     w = manipulability(arm, q)            # -> [...]        sqrt(det(J J^T))
     j_m, j_e = cost_terms(arm, q)         # -> 1/man(q), ||g(q)||^2   (paper 2, eqs. 6-7)
 

@@ -4,9 +4,10 @@ The path is the straight joint-space line with a quintic (minimum-jerk) time law
 ends; tau(t) = M(q) qddot + C(q, qdot) qdot + g(q) is full inverse dynamics (C MuJoCo mj_rne with
 accelerations; no friction), sampled at `steps` points and integrated with the trapezoid rule.
 Rest to rest and without friction, the signed W equals U(q1) - U(q0) (work-energy theorem), which
-the tests check; mode="positive" integrates only the positive joint power, sum_i max(qdot_i tau_i, 0),
-i.e. what motors without regeneration spend. C MuJoCo rather than MJX: it is an option evaluated per
-pair of viewpoints outside the planner's graph, and it costs no compile.
+the tests check; mode="positive" integrates only the positive joint power,
+sum_i max(qdot_i tau_i, 0), i.e. what motors without regeneration spend. C MuJoCo rather than
+MJX: it is an option evaluated per pair of viewpoints outside the planner's graph, and it costs
+no compile.
 """
 from __future__ import annotations
 

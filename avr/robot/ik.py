@@ -47,7 +47,8 @@ def panda_urdf() -> str:
         joints.append(
             f'  <joint name="joint{i + 1}" type="revolute">\n'
             f'    <parent link="link{i}"/><child link="link{i + 1}"/>\n'
-            f'    <origin xyz="{xyz[0]:.12g} {xyz[1]:.12g} {xyz[2]:.12g}" rpy="{alpha:.12g} 0 0"/>\n'
+            f'    <origin xyz="{xyz[0]:.12g} {xyz[1]:.12g} {xyz[2]:.12g}" '
+            f'rpy="{alpha:.12g} 0 0"/>\n'
             f'    <axis xyz="0 0 1"/>\n'
             f'    <limit lower="{mjcf.Q_MIN[i]:.12g}" upper="{mjcf.Q_MAX[i]:.12g}" effort="'
             f'{mjcf.TAU_MAX[i]:.12g}" velocity="2.6"/>\n'

@@ -15,8 +15,8 @@ single views are ambiguous and a place is recognised only by the combination of 
 
 `difficulty` (one knob, >= 0) scales the seasonal shift (each season's parameters are blended
 from the reference season by min(1, difficulty)) and the per-frame nuisance (viewpoint jitter,
-random illumination changes). It was calibrated once so that
-single-view test accuracy lands in the task's 60-90 % band (docs/vpr.md), not to favour a method.
+random illumination changes). The configs set it once, from the single-view test accuracy of
+the classifier alone (docs/vpr.md, "Difficulty calibration"), never from the planner results.
 
 All randomness is seeded: `render_workspace(cfg, workspace, season, seed)` is deterministic.
 """

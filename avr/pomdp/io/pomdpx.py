@@ -636,7 +636,8 @@ class _Pomdpx:
                 raise self.error(t.line, f"joint successor lists grow past {_MAX_SLOTS} slots")
             if kf == 1:         # deterministic factor (most of them): no new slots
                 step = self.stride[id(var)] * top[:, 0][cfg]                # [A, S, K]
-                prob = prob * top_p[:, 0][cfg]
+                if not (top_p[:, 0] == 1.0).all():
+                    prob = prob * top_p[:, 0][cfg]
                 if var.observed:
                     nx = nx + step
                 else:
