@@ -1,5 +1,5 @@
-# Paper 1 (active VPR), full evaluation: as vpr_small.yaml with 2x supersampled 32 px renders, a wider
-# CNN, a finer grid (L/16), 3 evaluation seeds and a 3 x 3 C_b x C_l sweep on every workspace.
+# Paper 1 (active VPR), full evaluation: as vpr_small.yaml with 2x supersampled renders, 12 CNN epochs,
+# a finer grid (L/16), 3 evaluation seeds and a 3 x 3 C_b x C_l sweep on every workspace.
 seed: 0
 workspaces: [0, 1, 2]
 scene:
@@ -14,9 +14,9 @@ domains:
   test: early_spring        # NCLT 2012-03-31
 classifier:
   arch: vgg_tiny
-  width: 16
+  width: 8
   dense: 64
-  input_size: 32
+  input_size: 24
   epochs: 12
   batch_size: 64
   learning_rate: 0.003

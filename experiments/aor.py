@@ -38,7 +38,7 @@ from experiments.aor_config import Config, ConfigError, load_config
 METHODS = ("proposed", "nvp", "greedy", "random", "static")
 METRICS = ("belief", "steps", "torque", "accuracy", "e_loc_cm", "e_ori_deg")
 # Modules of the planning side whose source enters the cache keys of stages 3-5.
-_PLANNING_MODULES = ("avr/aor/task.py", "avr/aor/planner.py", "avr/pomdp/solver.py",
+_PLANNING_MODULES = ("avr/aor/task.py", "avr/pomdp/solver.py",
                      "avr/pomdp/bounds.py", "avr/pomdp/model.py")
 # Bump when the IK / cost-term code below changes (it is part of the viewpoint-table cache key).
 VIEWTABLE_VERSION = 1

@@ -479,3 +479,35 @@ def test_config_errors_name_the_key(tmp_path):
     good.write_text("classes: [mug, bottle]\neval:\n  targets: [mug]\n")
     cfg = load_config(good, ["eval.runs=7"])
     assert cfg.classes == ("mug", "bottle") and cfg.eval.runs == 7
+
+
+def test_lookahead_floors_leaves_at_the_exact_decision_value():
+    """A vector set whose decide vectors carry a loose bound on the absorbed state (offset -5)
+    must not make stopping look better than scanning: the leaves of the lookahead are floored at
+    the exact value of deciding, so the action equals the depth-1 expectimax (leaf = decide)."""
+    import jax.numpy as jnp
+    from avr.aor import planner
+    from avr.pomdp.model import AlphaVectors
+    view_cost = np.zeros(3)
+    owners, values, actions = [], [], []
+    for x in range(3):
+        for g in range(2):
+            owners.append(x)
+            values.append(-TINY_DECISION[g] - 5.0)
+            actions.append(3 + g)
+    alphas = AlphaVectors(values=np.array(values), action=np.array(actions), x=np.array(owners))
+    uniform = np.array([0.5, 0.5])
+    for lookahead in (True, False):
+        policy = planner.make_alpha_policy(alphas, TINY_OBS, TINY_MOVE, view_cost, TINY_DECISION,
+                                           TINY_DISCOUNT, lookahead=lookahead)
+        got = int(planner.alpha_action(policy, 0, jnp.asarray(uniform)))
+        if lookahead:
+            _, ref = _expectimax(TINY_OBS, TINY_MOVE, view_cost, TINY_DECISION, TINY_DISCOUNT, 0,
+                                 uniform, 1)
+            assert ref == 1 and got == ref                 # scan at the informative v1
+        else:
+            assert got == 3                                # no lookahead: decide (exact -1 > -6)
+    # Certain belief: deciding the right hypothesis beats any scan.
+    policy = planner.make_alpha_policy(alphas, TINY_OBS, TINY_MOVE, view_cost, TINY_DECISION,
+                                       TINY_DISCOUNT, lookahead=True)
+    assert int(planner.alpha_action(policy, 1, jnp.asarray([0.0, 1.0]))) == 4

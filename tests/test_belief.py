@@ -11,6 +11,10 @@ from avr.pomdp.model import make_momdp, make_pomdp, to_flat
 # float32 filter vs float64 loop, sums of <= 12 products of probabilities.
 TOL = 2e-6
 
+# Jitted once for the loops below (eager calls would compile primitive by primitive).
+update = jax.jit(belief_update)
+momdp_update = jax.jit(momdp_belief_update)
+
 
 def random_pomdp(rng, a=3, s=6, o=4, sparsity=0.5):
     t = rng.random((a, s, s)) * (rng.random((a, s, s)) > sparsity)
@@ -68,7 +72,6 @@ def np_momdp_update(model, x, belief, a, x2, o):
 def test_pomdp_update_matches_numpy_loop():
     rng = np.random.default_rng(0)
     model, t, obs = random_pomdp(rng)
-    update = jax.jit(belief_update)
     for belief in random_beliefs(rng, 5, model.num_states):
         for a in range(model.num_actions):
             for o in range(model.num_observations):
@@ -83,7 +86,7 @@ def test_evidence_is_a_distribution_over_observations():
     model, _, _ = random_pomdp(rng)
     belief = jnp.asarray(random_beliefs(rng, 1, model.num_states)[0])
     for a in range(model.num_actions):
-        total = sum(float(belief_update(model, belief, a, o)[1])
+        total = sum(float(update(model, belief, a, o)[1])
                     for o in range(model.num_observations))
         assert total == pytest.approx(1.0, abs=1e-5)
 
@@ -130,13 +133,12 @@ def test_momdp_update_matches_numpy_loop():
     rng = np.random.default_rng(2)
     model = random_momdp(rng)
     beliefs = random_beliefs(rng, 4, model.num_y)
-    update = jax.jit(momdp_belief_update)
     for belief in beliefs:
         for x in range(model.num_x):
             for a in range(model.num_actions):
                 for x2 in range(model.num_x):
                     for o in range(model.num_observations):
-                        post, ev = update(model, x, jnp.asarray(belief), a, x2, o)
+                        post, ev = momdp_update(model, x, jnp.asarray(belief), a, x2, o)
                         ref, ev_ref = np_momdp_update(model, x, belief, a, x2, o)
                         assert float(ev) == pytest.approx(ev_ref, abs=TOL)
                         if ev_ref > 0:
@@ -158,10 +160,10 @@ def test_momdp_update_agrees_with_flat_filter_conditioned_on_x():
         joint_b[x * num_y:(x + 1) * num_y] = belief
         for a in range(model.num_actions):
             for o in range(model.num_observations):
-                post_flat, ev_flat = belief_update(flat, jnp.asarray(joint_b), a, o)
+                post_flat, ev_flat = update(flat, jnp.asarray(joint_b), a, o)
                 blocks = np.asarray(post_flat).reshape(num_x, num_y) * float(ev_flat)
                 for x2 in range(num_x):
-                    post, ev = momdp_belief_update(model, x, jnp.asarray(belief), a, x2, o)
+                    post, ev = momdp_update(model, x, jnp.asarray(belief), a, x2, o)
                     assert float(ev) == pytest.approx(blocks[x2].sum(), abs=TOL)
                     if blocks[x2].sum() > 1e-6:
                         np.testing.assert_allclose(np.asarray(post),

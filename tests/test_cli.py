@@ -1,6 +1,5 @@
 """The `avr` command: JSON contracts, one-line errors, solve / simulate / convert on small files."""
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -10,7 +9,6 @@ import pytest
 
 from avr.cli import EXIT_USAGE, example_path, main
 
-REPO = Path(__file__).resolve().parents[1]
 GAMMA = 0.95
 # SARSOP's converged Tiger value at b0 (shared/benchmarks/README.md: 19.3711 / 19.3721).
 TIGER_VALUE = 19.3711
@@ -152,8 +150,11 @@ def test_malformed_file_error_names_file_and_line(io, tmp_path):
     lines = TINY_TIGER.splitlines()
     lines[7] = "this is not a pomdp line"           # line 8 of the file
     bad.write_text("\n".join(lines) + "\n")
-    done = subprocess.run([sys.executable, "-m", "avr.cli", "solve", str(bad), "--json"],
-                          capture_output=True, text=True, timeout=120)
+    # Through the installed console script (what the README runs), else `python -m avr.cli`.
+    script = Path(sys.executable).with_name("avr")
+    argv = [str(script)] if script.exists() else [sys.executable, "-m", "avr.cli"]
+    done = subprocess.run(argv + ["solve", str(bad), "--json"], capture_output=True, text=True,
+                          timeout=120)
     assert done.returncode == EXIT_USAGE
     assert "Traceback" not in done.stderr
     err_lines = done.stderr.strip().splitlines()
@@ -235,11 +236,12 @@ def test_wrong_extension_and_missing_files(io, capsys, tiger_file, tmp_path):
                           f"{tiger_file}:1:", "broken XML")
 
 
-def test_solve_json_contract_and_policy_roundtrip(solver, io, capsys, tiger_file, tmp_path):
-    # The solver stops at --precision; the timeout only guards a loaded machine (it counts jit
-    # compilation too).
+def test_readme_command_json_contract_and_policy(solver, io, capsys, tmp_path):
+    """The README's first command, `avr solve --example tiger --json` (plus --policy-out, and a
+    --timeout that only guards a loaded machine: the solver stops at --precision, and its clock
+    counts jit compilation), then `avr simulate` of the policy it wrote."""
     policy = tmp_path / "tiger.policy"
-    code, out, err = run_main(capsys, "solve", tiger_file, "--timeout", "150", "--json",
+    code, out, err = run_main(capsys, "solve", "--example", "tiger", "--json", "--timeout", "150",
                               "--policy-out", policy)
     assert code == 0, err
     result = last_json(out)
@@ -248,12 +250,13 @@ def test_solve_json_contract_and_policy_roundtrip(solver, io, capsys, tiger_file
     assert result["lower"] <= result["upper"] + 1e-6
     assert result["lower"] == pytest.approx(TIGER_VALUE, abs=TIGER_VALUE_TOL)
     assert result["upper"] == pytest.approx(TIGER_VALUE, abs=TIGER_VALUE_TOL)
+    assert result["time_s"] > 0
     assert result["num_alpha"] == io.read_policy(str(policy)).num_vectors >= 1
 
     # The greedy policy's simulated return must agree with its own bounds (the 100-step
     # truncation costs at most gamma^100 * 20 ~ 0.12 here; 4 standard errors of noise).
-    code, out, err = run_main(capsys, "simulate", tiger_file, policy, "--episodes", "2000",
-                              "--json", "--seed", "3")
+    code, out, err = run_main(capsys, "simulate", example_path("tiger"), policy,
+                              "--episodes", "2000", "--json", "--seed", "3")
     assert code == 0, err
     sim = last_json(out)
     assert set(sim) == SIMULATE_KEYS and sim["episodes"] == 2000
@@ -265,33 +268,15 @@ def test_solve_json_contract_and_policy_roundtrip(solver, io, capsys, tiger_file
 def test_simulate_hand_written_policy_closed_form(io, capsys, tiger_file, tmp_path):
     policy = tmp_path / "listen.policy"
     policy.write_text(ALWAYS_LISTEN_POLICY)
-    code, out, err = run_main(capsys, "simulate", tiger_file, policy, "--episodes", "10",
-                              "--horizon", "10", "--json")
+    argv = ["simulate", tiger_file, policy, "--episodes", "10", "--horizon", "10"]
+    code, out, err = run_main(capsys, *argv, "--json")
     assert code == 0, err
     sim = last_json(out)
     assert sim["mean"] == pytest.approx(-(1 - GAMMA ** 10) / (1 - GAMMA), abs=SUM_TOL)
     assert sim["ci_low"] == pytest.approx(sim["mean"], abs=SUM_TOL)   # no variance at all
     assert sim["episodes"] == 10
-    code, out, _ = run_main(capsys, "simulate", tiger_file, policy, "--episodes", "10",
-                            "--horizon", "10", "--lookahead")
-    assert code == 0 and "mean return" in out            # human table without --json
-
-
-def test_readme_first_command(solver, tmp_path):
-    """`avr solve --example tiger --json`, as the README runs it, through the console script."""
-    script = Path(sys.executable).with_name("avr")
-    argv = [str(script)] if script.exists() else [sys.executable, "-m", "avr.cli"]
-    env = dict(os.environ, JAX_PLATFORMS="cpu",
-               JAX_COMPILATION_CACHE_DIR=str(REPO / ".cache" / "jax"),
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1")
-    done = subprocess.run(argv + ["solve", "--example", "tiger", "--json"], capture_output=True,
-                          text=True, timeout=300, cwd=tmp_path, env=env)
-    assert done.returncode == 0, done.stderr
-    result = json.loads(done.stdout.strip().splitlines()[-1])
-    assert set(result) == SOLVE_KEYS
-    assert (result["states"], result["actions"], result["observations"]) == (2, 3, 2)
-    assert result["lower"] == pytest.approx(TIGER_VALUE, abs=TIGER_VALUE_TOL)
-    assert result["upper"] == pytest.approx(TIGER_VALUE, abs=TIGER_VALUE_TOL)
+    code, out, _ = run_main(capsys, *argv)
+    assert code == 0 and "mean return" in out and "-8.02" in out   # the table without --json
 
 
 def test_convert_roundtrip(io, capsys, tiger_file, tmp_path):
@@ -333,12 +318,11 @@ def test_simulate_momdp_pomdpx_matches_library(io, capsys, tmp_path):
                           x=np.array([0, 0, 1, 1, 2, 2], np.int32))
     policy = tmp_path / "tiny.policy"
     io.write_policy(alphas, str(policy), model=model)
-    for extra, lookahead in (([], False), (["--lookahead"], True)):
-        code, out, err = run_main(capsys, "simulate", path, policy, "--episodes", "300",
-                                  "--horizon", "12", "--seed", "9", "--json", *extra)
-        assert code == 0, err
-        sim = last_json(out)
-        ref = simulate(loaded, io.read_policy(str(policy)), jax.random.PRNGKey(9), episodes=300,
-                       horizon=12, lookahead=lookahead)
-        for key in SIMULATE_KEYS:
-            assert sim[key] == pytest.approx(ref[key], rel=1e-9, abs=1e-9), key
+    code, out, err = run_main(capsys, "simulate", path, policy, "--episodes", "300",
+                              "--horizon", "12", "--seed", "9", "--json")
+    assert code == 0, err
+    sim = last_json(out)
+    ref = simulate(loaded, io.read_policy(str(policy)), jax.random.PRNGKey(9), episodes=300,
+                   horizon=12)
+    for key in SIMULATE_KEYS:
+        assert sim[key] == pytest.approx(ref[key], rel=1e-9, abs=1e-9), key

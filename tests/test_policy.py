@@ -1,5 +1,6 @@
 """Policy execution vs NumPy loops: greedy alpha-vector action, value, one-step lookahead."""
 import numpy as np
+import jax
 import jax.numpy as jnp
 import pytest
 
@@ -154,7 +155,8 @@ def test_lookahead_single_and_flat_model():
                           action=rng.integers(0, 3, 6).astype(np.int32), x=np.zeros(6, np.int32))
     belief = np.array([0.1, 0.2, 0.3, 0.4])
     q_ref = np_lookahead_q(momdp, alphas, 0, belief)
-    assert int(lookahead_action(flat, alphas, 0, jnp.asarray(belief))) == int(np.argmax(q_ref))
+    # Unbatched, on the flat model itself (jitted: eager vmaps compile primitive by primitive).
+    assert int(jax.jit(lookahead_action)(flat, alphas, 0, jnp.asarray(belief))) == int(np.argmax(q_ref))
 
 
 def test_successor_sets_are_the_distinct_live_successors():

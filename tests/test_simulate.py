@@ -207,17 +207,18 @@ def test_mean_return_matches_exact_evaluation(name, lookahead):
     assert result["ci_high"] - result["mean"] == pytest.approx(Z_95 * se)
 
 
-def test_tiger_threshold_policy_by_hand():
-    # Listen until two net hearings on one side (b > 10/11), then open the other door. In 2
-    # steps it only listens: -1 - 0.95 every episode.  In 3 steps it opens at t = 2 after two
-    # equal hearings (p = 0.85^2 + 0.15^2 = 0.745), winning 10 with probability 0.85^2 / 0.745.
+def test_exact_reference_by_hand_on_tiger():
+    # The enumeration the simulator is checked against, checked by hand. The threshold policy
+    # listens until two net hearings on one side (b > 10/11), then opens the other door: in 2
+    # steps it only listens (-1 - 0.95); in 3 it opens at t = 2 after two equal hearings
+    # (p = 0.85^2 + 0.15^2 = 0.745), winning 10 with probability 0.85^2 / 0.745, else -100.
     model, alphas = problem("tiger")
-    two = episode_returns(model, alphas, jax.random.PRNGKey(0), episodes=100, horizon=2)
-    np.testing.assert_allclose(two, -1.95, atol=1e-5)
+    act = np_greedy(as_momdp(model), alphas)
+    assert exact_return(model, act, 2) == pytest.approx(-1.95)
     p_same = 0.85 ** 2 + 0.15 ** 2
     p_right = 0.85 ** 2 / p_same
     exact3 = -1.95 + GAMMA ** 2 * (p_same * (10 * p_right - 100 * (1 - p_right)) - (1 - p_same))
-    assert exact_return(model, np_greedy(as_momdp(model), alphas), 3) == pytest.approx(exact3)
+    assert exact_return(model, act, 3) == pytest.approx(exact3)
 
 
 def test_keys_are_consumed_and_runs_are_reproducible():

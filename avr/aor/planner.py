@@ -69,18 +69,25 @@ def make_alpha_policy(alphas: AlphaVectors, obs_prob, move_cost, view_cost, deci
 
 
 def _value(policy: AlphaPolicy, x: Array, belief: Array) -> Array:
-    """Lower-bound value max over vectors owned by x of alpha . b (-inf if x owns none)."""
+    """Lower-bound value at (x, b): the best vector owned by x, or deciding now, whichever is
+    larger. Deciding is terminal, so its exact value -min_g E_b[J_H(g, .)] is itself a lower
+    bound; the solver's decide vectors carry its (anytime, possibly loose) bound on the absorbed
+    state's value, which alone would make every continuation look worse than stopping."""
     scores = policy.values @ belief                                   # [N]
-    return jnp.max(jnp.where(policy.owner == x, scores, -jnp.inf))
+    vectors = jnp.max(jnp.where(policy.owner == x, scores, -jnp.inf))
+    return jnp.maximum(vectors, -jnp.min(expected_decision_cost(policy.decision, belief)))
 
 
 def alpha_action(policy: AlphaPolicy, x: Array, belief: Array) -> Array:
     """Action of the best alpha vector owned by x (or, with lookahead, the one-step lookahead
     action: Q(b, a) = R(b, a) + discount * sum_o p(o | b, a) V(b'_{a,o}), V from the vectors)."""
+    v = policy.obs_prob.shape[0]
     if not policy.lookahead:
         scores = jnp.where(policy.owner == x, policy.values @ belief, -jnp.inf)
-        return policy.action[jnp.argmax(scores)]
-    v = policy.obs_prob.shape[0]
+        q_decide = -expected_decision_cost(policy.decision, belief)       # [G] exact
+        best = jnp.argmax(scores)
+        return jnp.where(jnp.max(q_decide) >= scores[best], v + jnp.argmax(q_decide),
+                         policy.action[best])
     joint = belief[None, :, None] * policy.obs_prob                   # [V, H, O]
     evidence = joint.sum(1)                                           # [V, O]
     post = joint / jnp.maximum(evidence[:, None, :], 1e-30)           # [V, H, O]

@@ -228,4 +228,11 @@ def load_checkpoint(cfg: ClassifierConfig, path) -> Classifier:
             {"params": template.params, "batch_stats": template.batch_stats}, data)
     except (ValueError, KeyError) as err:
         raise ValueError(f"{path}: checkpoint does not match classifier config {cfg}: {err}") from None
+    # from_bytes does not check array shapes: compare every leaf with the template.
+    want = jax.tree_util.tree_leaves_with_path({"params": template.params, "batch_stats": template.batch_stats})
+    got = jax.tree_util.tree_leaves(restored)
+    for (kp, w), g in zip(want, got):
+        if np.shape(w) != np.shape(g):
+            raise ValueError(f"{path}: checkpoint does not match classifier config {cfg}: "
+                             f"{jax.tree_util.keystr(kp)} has shape {np.shape(g)}, expected {np.shape(w)}")
     return Classifier(restored["params"], restored["batch_stats"], cfg)
