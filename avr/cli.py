@@ -174,11 +174,15 @@ def _solve(path: Path, timeout: float, precision: float, seed: int, policy_out, 
 
 
 def cmd_solve(args) -> int:
-    if args.timeout <= 0:
+    if not args.timeout > 0:                  # also rejects nan
         raise CliError(f"--timeout must be > 0, got {args.timeout:g}")
-    if args.precision <= 0:
+    if not args.precision > 0:
         raise CliError(f"--precision must be > 0, got {args.precision:g}")
     path = _model_arg(args)
+    if args.policy_out is not None and not Path(args.policy_out).resolve().parent.is_dir():
+        # Fail before a long solve, not after it.
+        raise CliError(f"--policy-out {args.policy_out}: directory "
+                       f"{Path(args.policy_out).resolve().parent} does not exist")
     _, _, summary = _solve(path, args.timeout, args.precision, args.seed, args.policy_out)
     if args.json:
         _emit_json(summary)

@@ -512,6 +512,8 @@ def plot_fig2(path: Path, name: str, results: dict, methods=("proposed", "nvp"))
     ax1.set_title(f"{name}: mean over {results[methods[0]]['steps'].shape[0]} runs")
     ax2.set_ylabel("cumulative ||g(q)||² [N²m²]")
     ax2.set_xlabel("step (viewpoints visited)")
+    from matplotlib.ticker import MaxNLocator
+    ax2.xaxis.set_major_locator(MaxNLocator(integer=True))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -231,6 +231,9 @@ def test_wrong_extension_and_missing_files(io, capsys, tiger_file, tmp_path):
     assert_one_line_error(*run_main(capsys, "simulate", tiger_file, missing)[::2], str(missing),
                           "no such file")
     assert_one_line_error(*run_main(capsys, "solve", tmp_path)[::2], str(tmp_path), "not a file")
+    assert_one_line_error(*run_main(capsys, "solve", tiger_file, "--policy-out",
+                                    tmp_path / "no" / "p.policy")[::2], "--policy-out",
+                          "does not exist")
     # A model file given as the policy: reported as the policy's fault, with its line.
     assert_one_line_error(*run_main(capsys, "simulate", tiger_file, tiger_file)[::2],
                           f"{tiger_file}:1:", "broken XML")

@@ -574,7 +574,16 @@ def solve(model, *, timeout: float = 60.0, precision: float = 1e-3,
 
     model: POMDP or MOMDP. Returns alpha vectors (lower bound / policy; flat vectors with x = 0 for
     a POMDP) and the bounds at b0 (for a MOMDP: sum_x p(x) V(x, b_y0(x))).
+    progress(record) is called after every round with the history record
+    (time_s, lower, upper, num_alpha, num_points, capacity).
     """
+    # Full f32 matrix products: GPUs default to TF32 (10-bit mantissa), which is far too coarse
+    # for bound comparisons at 1e-8 of the value scale.
+    with jax.default_matmul_precision("highest"):
+        return _solve(model, timeout, precision, progress, seed, trials, depth)
+
+
+def _solve(model, timeout, precision, progress, seed, trials, depth) -> SolveResult:
     start = time.perf_counter()
     flat_map = None
     if isinstance(model, POMDP):
