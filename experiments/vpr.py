@@ -354,8 +354,14 @@ def plot_beliefs(traces: dict, routes, starts, path: Path, episodes: int, route_
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     tr = traces["proposed"]
-    num = len(routes)
-    pick = np.linspace(0, num - 1, episodes).astype(int)
+    # One episode per route where possible, preferring those that took more than one image.
+    length = (tr["action"] >= 0).sum(1)                                  # decisions per episode
+    pick = []
+    for c in range(int(routes.max()) + 1):
+        idx = np.flatnonzero(routes == c)
+        pick.append(int(idx[np.argmax(length[idx])]))
+    pick = pick[:episodes]
+    episodes = len(pick)
     fig, axes = plt.subplots(1, episodes, figsize=(3.2 * episodes, 2.8), squeeze=False)
     for ax, e in zip(axes[0], pick):
         acts = tr["action"][e]

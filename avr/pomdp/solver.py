@@ -194,8 +194,26 @@ def _backup_point(pm: Prepared, st: Bounds, x: Array, belief: Array, single_x: b
     live = psucc > 0
 
     rows = tau.reshape(j_n, a_n * o_n, y_n)
+    r_n = a_n * o_n
+    # The node's own belief rides along as one more row (one chunk loop per bound, not two):
+    # X = 1: an extra row of the single owner; else an extra owner x whose first row is b.
+    if single_x:
+        own_all = owners
+        rows_all = jnp.concatenate([rows, belief[None, None, :]], axis=1)    # [1, R+1, Y]
+    else:
+        own_all = jnp.concatenate([owners, x[None]])                         # [J+1]
+        here_rows = jnp.zeros((1, r_n, y_n), rows.dtype).at[0, 0].set(belief)
+        rows_all = jnp.concatenate([rows, here_rows], axis=0)                # [J+1, R, Y]
+
+    def split(v):   # [J or J+1, R(+1)] -> successors [J, R], value at the node []
+        if single_x:
+            return v[:, :r_n], v[0, r_n]
+        return v[:j_n], v[j_n, 0]
+
     # Lower bound: best vector of owner x'_j for each successor.
-    lo_val, lo_idx = _lower_best(st, owners, rows, single_x)                 # [J, A*O]
+    lo_all, idx_all = _lower_best(st, own_all, rows_all, single_x)
+    lo_val, lb_here = split(lo_all)
+    lo_idx, _ = split(idx_all)
     lo_succ = jnp.where(live, lo_val.reshape(j_n, a_n, o_n), 0.0)
     chosen = st.lv[lo_idx.reshape(j_n, a_n, o_n)]                           # [J, A, O, Y]
     reward = pm.reward[:, x]                                                # [A, Y]
@@ -210,14 +228,9 @@ def _backup_point(pm: Prepared, st: Bounds, x: Array, belief: Array, single_x: b
     a_low = jnp.argmax(q_low)
 
     # Upper bound: sawtooth at every successor.
-    ub_succ = _upper_saw(st, owners, rows, single_x)
-    ub_succ = jnp.where(live, ub_succ.reshape(j_n, a_n, o_n), 0.0)
+    ub_val, ub_here = split(_upper_saw(st, own_all, rows_all, single_x))
+    ub_succ = jnp.where(live, ub_val.reshape(j_n, a_n, o_n), 0.0)
     q_up = rb + gamma * ub_succ.sum(axis=(0, 2))
-
-    # Current bounds at the point itself.
-    here = belief[None, None, :]
-    lb_here = _lower_best(st, x[None], here, single_x)[0][0, 0]
-    ub_here = _upper_saw(st, x[None], here, single_x)[0, 0]
     return dict(tau=tau, psucc=psucc, lo_succ=lo_succ, ub_succ=ub_succ, q_low=q_low, q_up=q_up,
                 new_vec=g[a_low], new_act=a_low.astype(jnp.int32), new_low=q_low[a_low],
                 new_up=jnp.max(q_up), lb_here=lb_here, ub_here=ub_here)
