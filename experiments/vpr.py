@@ -234,6 +234,9 @@ def prepare_workspace(cfg: Config, workspace: int, out: Path) -> dict:
     return dict(pdv=pdv, accuracy=acc, history=history, train_s=train_s, sample=sample)
 
 
+_WARM: set = set()      # MOMDP shapes already compiled by the solver in this process
+
+
 def build_planner(cfg: Config, image_obs: np.ndarray, costs: Costs, timeout: float, seed: int):
     import jax.numpy as jnp
     from avr.pomdp.solver import solve
@@ -242,6 +245,13 @@ def build_planner(cfg: Config, image_obs: np.ndarray, costs: Costs, timeout: flo
     from avr.vpr.task import Grid, build_momdp
     grid = Grid(cfg.scene.route_length, cfg.task.refine)
     model = build_momdp(grid, image_obs, costs, cfg.task.discount)
+    shape = (model.num_actions, model.num_x, model.num_y, model.num_observations)
+    if shape not in _WARM:
+        # The solver skips a round that it expects to overrun the timeout, estimating a round
+        # after buffer growth by the first (compiling) round of the call; a throw-away solve
+        # compiles first, so the real solve's timeout is spent on rounds, not on compilation.
+        solve(model, timeout=min(5.0, timeout), precision=cfg.solver.precision, seed=seed)
+        _WARM.add(shape)
     res = solve(model, timeout=timeout, precision=cfg.solver.precision, seed=seed)
     planner = Planner(model=model, alphas=res.alphas, image_obs=np.asarray(image_obs, np.float32),
                       costs=np.asarray(mht.paper_action_costs(costs.image_cost, costs.move_cost)))

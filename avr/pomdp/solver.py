@@ -644,6 +644,7 @@ def _solve(model, timeout, precision, progress, seed, trials, depth) -> SolveRes
 
     lo_r, up_r, lower, upper = bounds_now()
     pruned_at = PRUNE_MIN
+    round_times = []
     while True:
         now = time.perf_counter() - start
         rec = dict(time_s=now, lower=lower, upper=upper, num_alpha=int(st.ln),
@@ -654,18 +655,26 @@ def _solve(model, timeout, precision, progress, seed, trials, depth) -> SolveRes
         if upper - lower <= precision or now >= timeout:
             break
         prune = int(st.ln) > PRUNE_GROWTH * pruned_at
+        shape_before = (st.lv.shape, st.pb.shape, st.lidx.shape, st.pidx.shape)
         st = _ensure_room(pm, st, initial_y, per_round, single_x, prune=prune)
         if prune:
             pruned_at = max(int(st.ln), PRUNE_MIN)
+        # A round cannot be interrupted: skip it if it would end past the timeout (estimated by
+        # the last round, or by the first, compiling, round when the buffers grew).
+        grew = (st.lv.shape, st.pb.shape, st.lidx.shape, st.pidx.shape) != shape_before
+        if round_times and now + (round_times[0] if grew else round_times[-1]) > timeout:
+            break
         gap_r = np.maximum(up_r - lo_r, 0.0)
         root_p = np.zeros(x_n, np.float32)
         root_p[roots] = root_w * np.maximum(gap_r, 1e-12)
         root_p /= root_p.sum()
         eps = max(KAPPA * (upper - lower), 0.5 * precision)
         key, sub = jax.random.split(key)
+        t_round = time.perf_counter()
         st, _ = _round(pm, st, sub, jnp.asarray(root_p), jnp.asarray(eps, jnp.float32), tol,
                        trials=trials, depth=depth, single_x=single_x)
         lo_r, up_r, lower, upper = bounds_now()
+        round_times.append(time.perf_counter() - t_round)
 
     alphas = _export_alphas(st, flat_map, blind)
     return SolveResult(alphas=alphas, lower=lower, upper=upper,
