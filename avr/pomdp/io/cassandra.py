@@ -26,7 +26,7 @@ import re
 
 import numpy as np
 
-from avr.pomdp.io.errors import ParseError, float_formatter, format_float
+from avr.pomdp.io.errors import ParseError, is_float as _is_float, float_formatter, format_float
 from avr.pomdp.model import ROW_SUM_TOL, ModelError, POMDP, make_pomdp, to_flat
 
 _NAME = re.compile(r"^[A-Za-z][^\s:#*]*$")
@@ -863,14 +863,6 @@ def _token_offset(body: str, token: str) -> int:
         if m.group() == token:
             return m.start()
     return 0
-
-
-def _is_float(tok: str) -> bool:
-    try:
-        float(tok)
-        return True
-    except ValueError:
-        return False
 
 
 def read_pomdp(path) -> POMDP:

@@ -15,6 +15,15 @@ class ParseError(ValueError):
         super().__init__(f"{self.path}:{self.line}: {self.message}")
 
 
+def is_float(tok: str) -> bool:
+    """Whether `tok` reads as a Python float."""
+    try:
+        float(tok)
+        return True
+    except ValueError:
+        return False
+
+
 def format_float(value) -> str:
     """Shortest text that reads back to the same float32, always with a '.' (Cassandra's lexer
     wants one digit each side of the decimal point, and SARSOP's reads it with atof)."""

@@ -18,7 +18,7 @@ import os
 
 import numpy as np
 
-from avr.pomdp.io.errors import ParseError, float_formatter
+from avr.pomdp.io.errors import ParseError, is_float as _is_float, float_formatter
 from avr.pomdp.model import AlphaVectors, MOMDP, POMDP
 
 _XSI = "http://www.w3.org/2001/XMLSchema-instance"
@@ -110,14 +110,6 @@ def read_policy(path) -> AlphaVectors:
     return AlphaVectors(values=np.asarray(values, dtype=np.float32),
                         action=np.asarray(actions, dtype=np.int32),
                         x=np.asarray(xs, dtype=np.int32))
-
-
-def _is_float(tok: str) -> bool:
-    try:
-        float(tok)
-        return True
-    except ValueError:
-        return False
 
 
 def write_policy(alphas: AlphaVectors, path, model=None, *, model_name: str | None = None) -> None:

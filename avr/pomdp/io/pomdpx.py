@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from avr.pomdp.io.errors import ParseError, float_formatter, format_float
+from avr.pomdp.io.errors import ParseError, is_float as _is_float, float_formatter, format_float
 from avr.pomdp.model import ROW_SUM_TOL, ModelError, MOMDP, POMDP, make_momdp, make_pomdp
 
 # Largest dense factor table we fill (a CPT over all its parents and its variable).
@@ -790,14 +790,6 @@ def _joint_names(name_lists) -> tuple:
     for names in name_lists:
         out = [f"{a}_{b}" if a else b for a in out for b in names]
     return tuple(out)
-
-
-def _is_float(tok: str) -> bool:
-    try:
-        float(tok)
-        return True
-    except ValueError:
-        return False
 
 
 def read_pomdpx(path):
