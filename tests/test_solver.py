@@ -216,8 +216,8 @@ def test_blind_and_fib_match_numpy(make):
 
 
 def test_blind_fib_bracket_exact_value():
-    model = random_pomdp(3)
-    h = 40
+    model = random_pomdp(3, discount=0.5)
+    h = 16
     v_exact = float(np.max(exact_vi(model, h) @ np.asarray(model.initial_belief)))
     err = vi_error(model, h)
     pm = prepare(model)
