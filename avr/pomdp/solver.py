@@ -161,7 +161,8 @@ def _upper_saw(st: Bounds, owners: Array, rows: Array, single_x: bool):
         ratio = jnp.min(jnp.where(pts[:, None] > 0, rows[:, :, None, :] * inv[:, None], jnp.inf),
                         axis=-1)                                               # [J, R, CH]
         ok = (pos[None] < cnt[:, None])[:, None, :]
-        gain = jnp.where(ok, ratio * gain_c[:, None, :], 0.0)
+        # Dropping a point only loosens the bound, so non-finite terms are skipped, not kept.
+        gain = jnp.where(ok & jnp.isfinite(ratio), ratio * gain_c[:, None, :], 0.0)
         return jnp.minimum(low, jnp.min(gain, axis=-1))
 
     low = jax.lax.fori_loop(0, n_chunks, body, jnp.zeros(base.shape, rows.dtype))
@@ -264,6 +265,8 @@ def _insert_vectors(st: Bounds, vec, belief, act, owner, ok):
     n_cap, c_cap = st.lv.shape[0], st.lidx.shape[1]
     if st.lidx.shape[0] == 1:   # X = 1: the flat buffer is the owner's list (lidx unused)
         c_cap = n_cap
+    # Never store a non-finite vector or one made at an empty belief (it would poison the bound).
+    ok = ok & jnp.all(jnp.isfinite(vec), -1) & (belief.sum(-1) > 1e-20)
     pos, slot, written = _append_slots(st.ln, n_cap, st.lcnt, c_cap, owner, ok)
     tgt = jnp.where(written, pos, n_cap)                                   # out of range: dropped
     lv = st.lv.at[tgt].set(vec, mode="drop")
@@ -281,6 +284,8 @@ def _insert_points(st: Bounds, belief, value, owner, ok):
     m_cap, p_cap = st.pb.shape[0], st.pidx.shape[1]
     if st.pidx.shape[0] == 1:
         p_cap = m_cap
+    # A point needs positive mass and a finite value: an empty point's sawtooth ratio is inf.
+    ok = ok & jnp.isfinite(value) & (belief.sum(-1) > 1e-20)
     pos, slot, written = _append_slots(st.pn, m_cap, st.pcnt, p_cap, owner, ok)
     tgt = jnp.where(written, pos, m_cap)
     norm = belief / jnp.maximum(belief.sum(-1, keepdims=True), 1e-30)
