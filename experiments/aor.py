@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from avr.aor.recognition import json_default
 from experiments.aor_config import Config, ConfigError, load_config
 
 METHODS = ("proposed", "nvp", "greedy", "random", "static")
@@ -61,19 +62,9 @@ def _digest(paths) -> str:
     return h.hexdigest()
 
 
-def _json_default(obj):
-    if dataclasses.is_dataclass(obj):
-        return dataclasses.asdict(obj)
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    raise TypeError(f"cannot encode {type(obj).__name__}")
-
-
 def stage_key(stage: str, inputs: dict, modules=()) -> str:
     text = json.dumps({"stage": stage, "inputs": inputs, "source": _digest(modules)},
-                      sort_keys=True, default=_json_default)
+                      sort_keys=True, default=json_default)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -589,7 +580,7 @@ def run(cfg: Config, out: Path, progress: bool = True, command: str = "") -> dic
                                              total=int(len(v[0]["reachable"])),
                                              source=str(v[0].get("source", "")))
                                 for k, v in positions.items()})
-        (where / "meta.json").write_text(json.dumps(meta, indent=2, default=_json_default))
+        (where / "meta.json").write_text(json.dumps(meta, indent=2, default=json_default))
         if comp:
             log(f"{runs} runs per object: energy saving vs NVP {100 * comp['saving']:.1f} % "
                 f"(accuracy {comp['accuracy_proposed']:.2f} vs {comp['accuracy_nvp']:.2f}); "

@@ -338,11 +338,12 @@ def source_digest(modules=_PERCEPTION_MODULES) -> str:
 def cache_key(stage: str, inputs: dict, modules=_PERCEPTION_MODULES) -> str:
     """Short hash of a stage's inputs (JSON-able) and the perception sources."""
     text = json.dumps({"stage": stage, "inputs": inputs, "source": source_digest(modules)},
-                      sort_keys=True, default=_json_default)
+                      sort_keys=True, default=json_default)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def _json_default(obj):
+def json_default(obj):
+    """json.dumps default for cache keys and metadata: dataclasses, arrays, NumPy scalars."""
     if dataclasses.is_dataclass(obj):
         return dataclasses.asdict(obj)
     if isinstance(obj, np.ndarray):
