@@ -273,6 +273,7 @@ def test_momdp_against_exact_vi_of_flat_equivalent(monkeypatch):
     grow and be pruned during the solve."""
     monkeypatch.setattr(solver_mod, "INIT_VECTORS", 8)
     monkeypatch.setattr(solver_mod, "INIT_POINTS", 8)
+    monkeypatch.setattr(solver_mod, "BUFFER_BYTES", 0)
     m = random_momdp(5)
     flat = momdp_as_pomdp(m)
     h = 40

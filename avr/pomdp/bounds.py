@@ -52,10 +52,17 @@ class Prepared:
     initial_y: Array    # [X, Y] f32
     dense_t: Array      # [A, Y, Y'] f32 dense transition when `dense` (X = 1), else [1, 1, 1]
     dense_o: Array      # [A, Y', O] f32 observation p(o | a, y') when `dense`, else [1, 1, 1]
+    live_x: Array       # [X, A, L] int32  x' of the l-th live successor (x', o) of (x, a)
+    prob_live: Array    # [A, X, Y, K, L] f32  prob_obs of slot k towards live successor l
     discount: float = struct.field(pytree_node=False)
     num_groups: int = struct.field(pytree_node=False)      # G: most distinct x' in one row
     singleton_groups: bool = struct.field(pytree_node=False)  # every live group has one slot
     dense: bool = struct.field(pytree_node=False)  # flat and small: backups use dense matmuls
+
+    @property
+    def live_n(self) -> int:
+        """L: most (x', o) successor pairs that one (x, a) can reach (O for the dense path)."""
+        return int(self.live_x.shape[-1])
 
     @property
     def shape(self):
@@ -106,6 +113,7 @@ def prepare(model) -> Prepared:
         dense_o = obs[:, 0]
     else:
         dense_t = dense_o = np.zeros((1, 1, 1), np.float32)
+    live_x, prob_live = _live_successors(prob_obs, branch, succ, dense)
     return Prepared(
         next_x=jnp.asarray(nx, jnp.int32), next_y=jnp.asarray(ny, jnp.int32),
         next_prob=jnp.asarray(p), prob_obs=jnp.asarray(prob_obs, jnp.float32),
@@ -113,8 +121,36 @@ def prepare(model) -> Prepared:
         succ=jnp.asarray(succ), group=jnp.asarray(group),
         initial_x=jnp.asarray(m.initial_x, jnp.float32),
         initial_y=jnp.asarray(m.initial_y, jnp.float32), dense_t=jnp.asarray(dense_t),
-        dense_o=jnp.asarray(dense_o), discount=float(m.discount),
+        dense_o=jnp.asarray(dense_o), live_x=jnp.asarray(live_x),
+        prob_live=jnp.asarray(prob_live), discount=float(m.discount),
         num_groups=num_groups, singleton_groups=singleton, dense=dense)
+
+
+def _live_successors(prob_obs: np.ndarray, branch: np.ndarray, succ: np.ndarray, dense: bool):
+    """The successor pairs (x', o) that each (x, a) reaches with positive probability from some y.
+
+    A backup at (x, b) only needs these L rows per action instead of all J x O pairs (Tag with
+    the robot observed: L = 3 of J x O = 150; RockSample: 2 of 12). Returns live_x [X, A, L] (x' of
+    each pair, x itself for padding) and prob_live [A, X, Y, K, L] (prob_obs of slot k towards
+    pair l; zero for padding). The dense path (X = 1) keeps all O observations as its rows."""
+    a_n, x_n, y_n, k_n, o_n = prob_obs.shape
+    j_n = succ.shape[1]
+    if dense:
+        return np.zeros((1, a_n, o_n), np.int32), np.zeros((1, 1, 1, 1, 1), np.float32)
+    a_i, x_i, y_i, k_i, o_i = np.nonzero(prob_obs > 0)
+    mask = np.zeros((a_n, x_n, j_n * o_n), bool)
+    mask[a_i, x_i, branch[a_i, x_i, y_i, k_i] * o_n + o_i] = True
+    l_n = max(int(mask.sum(-1).max(initial=1)), 1)
+    order = np.argsort(~mask, axis=-1, kind="stable")[..., :l_n]           # [A, X, L] live first
+    ok = np.take_along_axis(mask, order, -1)
+    live_j, live_o = order // o_n, order % o_n
+    live_x = np.where(ok, succ[np.arange(x_n)[None, :, None], live_j],
+                      np.arange(x_n)[None, :, None]).transpose(1, 0, 2)      # [X, A, L]
+    po = np.take_along_axis(prob_obs, np.broadcast_to(
+        live_o[:, :, None, None, :], (a_n, x_n, y_n, k_n, l_n)), -1)        # [A, X, Y, K, L]
+    hit = branch[..., None] == live_j[:, :, None, None, :]
+    prob_live = np.where(hit & ok[:, :, None, None, :], po, 0.0).astype(np.float32)
+    return live_x.astype(np.int32), prob_live
 
 
 def _value_scale(pm: Prepared) -> Array:

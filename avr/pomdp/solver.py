@@ -44,9 +44,13 @@ KAPPA_SPREAD = 0.2
 # scale (R_max - R_min) / (1 - discount) (a few f32 ulps of the largest values).
 IMPROVE_RTOL = 1e-8
 # Initial capacities (grown by doubling) and the fill ratio that triggers pruning / growth.
-INIT_VECTORS = 256
-INIT_POINTS = 256
-INIT_OWNER = 32
+INIT_VECTORS = 2048
+INIT_POINTS = 4096
+# Buffers start as large as this many bytes allow (up to MAX_*): a round costs what is stored,
+# not what is allocated, while growing a buffer recompiles the round (seconds on a CPU).
+BUFFER_BYTES = 1 << 28
+MAX_VECTORS = 1 << 15
+MAX_POINTS = 1 << 16
 # Rows per step of the chunked loops over stored vectors / points (capacities are multiples).
 CHUNK = 32
 FILL_RATIO = 0.75
@@ -54,6 +58,9 @@ FILL_RATIO = 0.75
 # pruning (and exceeds PRUNE_MIN): a backup's cost is linear in the number of stored vectors.
 PRUNE_GROWTH = 1.5
 PRUNE_MIN = 64
+# A backup evaluates the sawtooth upper bound at its SAW_ROWS most probable successors (x', o)
+# only, and the cheaper corner interpolation at the others (Hallway: 32 of 105 rows).
+SAW_ROWS = 32
 # A flat POMDP is solved as the MOMDP of its observed blocks when the largest block is at least
 # this many times smaller than the state space.
 BLOCK_GAIN = 4
@@ -72,6 +79,8 @@ class Bounds:
     pb: Array        # [M, Y] normalised belief of each upper-bound point
     pv: Array        # [M] upper bound there
     pc: Array        # [M] pb . corner[owner]
+    pq: Array        # [M, Y] 1 / pb where pb > 0, else 0   (sawtooth ratio without a select:
+    pz: Array        # [M, Y] 0 where pb > 0, else +inf      min_y b(y) pq(y) + pz(y))
     pown: Array      # [M] int32
     pn: Array        # [] int32
     pidx: Array      # [X, P] int32
@@ -96,17 +105,19 @@ class SolveResult:
 # generously (no recompilation while they fill).
 
 def _owner_rows(idx_table: Array, cnt: Array, owners: Array, total: Array, single_x: bool):
-    """Row positions of the owners' items. -> idx [J, C'] int32, count [J] int32."""
+    """(index table, owners) for `_chunk_ids`, and the item count of each owner [J] int32."""
     if single_x:
         return None, jnp.broadcast_to(total, owners.shape)
-    return idx_table[owners], cnt[owners]
+    return (idx_table, owners), cnt[owners]
 
 
 def _chunk_ids(idx, start, size):
-    """Buffer rows start .. start + CHUNK - 1 of each owner -> [J, CHUNK] (or [CHUNK] flat)."""
+    """Buffer rows start .. start + CHUNK - 1 of each owner -> [J, CHUNK] (or [CHUNK] flat).
+    Only the chunk is gathered, so per-owner capacities cost nothing until they are used."""
     if idx is None:
         return start + jnp.arange(CHUNK)
-    return jax.lax.dynamic_slice_in_dim(idx, start, CHUNK, axis=1)
+    table, owners = idx
+    return table[owners[:, None], start + jnp.arange(CHUNK)[None, :]]
 
 
 def _lower_best(st: Bounds, owners: Array, rows: Array, single_x: bool):
@@ -137,6 +148,11 @@ def _lower_best(st: Bounds, owners: Array, rows: Array, single_x: bool):
     return jax.lax.fori_loop(0, n_chunks, body, init)
 
 
+def _min_ratio(rows, pq, pz):
+    """min_y rows[j, r, y] pq[j, c, y] + pz[j, c, y] -> [J, R, CH] (the sawtooth's phi)."""
+    return jnp.min(rows[:, :, None, :] * pq[:, None] + pz[:, None], axis=-1)
+
+
 def _upper_saw(st: Bounds, owners: Array, rows: Array, single_x: bool):
     """Sawtooth upper bound (Hauskrecht 2000) of owner j at each unnormalised row.
 
@@ -152,14 +168,12 @@ def _upper_saw(st: Bounds, owners: Array, rows: Array, single_x: bool):
         start = i * CHUNK
         pos = jnp.arange(CHUNK) + start
         if single_x:
-            pts = jax.lax.dynamic_slice_in_dim(st.pb, start, CHUNK, axis=0)[None]     # [1, CH, Y]
-            gain_c = jax.lax.dynamic_slice_in_dim(st.pv - st.pc, start, CHUNK)[None]  # [1, CH]
+            sl = lambda a: jax.lax.dynamic_slice_in_dim(a, start, CHUNK, axis=0)[None]
+            pq, pz, gain_c = sl(st.pq), sl(st.pz), sl(st.pv) - sl(st.pc)      # [1, CH, (Y)]
         else:
             ids = _chunk_ids(idx, start, CHUNK)
-            pts, gain_c = st.pb[ids], (st.pv - st.pc)[ids]                     # [J, CH, Y], [J, CH]
-        inv = 1.0 / jnp.where(pts > 0, pts, 1.0)                               # [J, CH, Y]
-        ratio = jnp.min(jnp.where(pts[:, None] > 0, rows[:, :, None, :] * inv[:, None], jnp.inf),
-                        axis=-1)                                               # [J, R, CH]
+            pq, pz, gain_c = st.pq[ids], st.pz[ids], st.pv[ids] - st.pc[ids]   # [J, CH, (Y)]
+        ratio = _min_ratio(rows, pq, pz)                                       # [J, R, CH]
         ok = (pos[None] < cnt[:, None])[:, None, :]
         # Dropping a point only loosens the bound, so non-finite terms are skipped, not kept.
         gain = jnp.where(ok & jnp.isfinite(ratio), ratio * gain_c[:, None, :], 0.0)
@@ -172,66 +186,83 @@ def _upper_saw(st: Bounds, owners: Array, rows: Array, single_x: bool):
 # ----------------------------------------------------------------------------------------------
 # The backup kernel at one belief point.
 
-def _backup_point(pm: Prepared, st: Bounds, x: Array, belief: Array, single_x: bool):
-    """Bellman backup of both bounds at (x, belief [Y]); also the successor data for sampling."""
-    a_n, _, y_n, k_n, o_n, j_n = pm.shape
-    gamma = pm.discount
-    owners = pm.succ[x]                                                     # [J]
-    a_ix = jnp.arange(a_n)[:, None, None, None]
-    o_ix = jnp.arange(o_n)[None, None, None, :]
-    if pm.dense:   # X = 1 = J: tau[0, a, o, y'] = sum_y b(y) T[a, y, y'] O[a, y', o]
-        pred = jnp.einsum("y,ayz->az", belief, pm.dense_t)                  # [A, Y']
-        tau = (pred[:, :, None] * pm.dense_o).transpose(0, 2, 1)[None]       # [1, A, O, Y']
-    else:
-        po = pm.prob_obs[:, x]                                              # [A, Y, K, O]
-        br = pm.branch[:, x]                                                # [A, Y, K]
-        ny = pm.next_y[:, x]                                                # [A, Y, K]
-        # Unnormalised successor beliefs tau[j, a, o, y'] = p(x'_j, o, y' | x, b, a).
-        w = belief[None, :, None, None] * po                                # [A, Y, K, O]
-        flat = ((br[..., None] * a_n + a_ix) * o_n + o_ix) * y_n + ny[..., None]
-        tau = jnp.zeros(j_n * a_n * o_n * y_n, belief.dtype).at[flat.reshape(-1)].add(w.reshape(-1))
-        tau = tau.reshape(j_n, a_n, o_n, y_n)
-    psucc = tau.sum(-1)                                                     # [J, A, O]
-    live = psucc > 0
-
-    rows = tau.reshape(j_n, a_n * o_n, y_n)
-    r_n = a_n * o_n
-    # The node's own belief rides along as one more row (one chunk loop per bound, not two):
-    # X = 1: an extra row of the single owner; else an extra owner x whose first row is b.
+def _corner_rows(st: Bounds, own_all: Array, single_x: bool, r_n: int) -> Array:
+    """Corner upper-bound vector of each successor row's owner -> [R, Y]."""
     if single_x:
-        own_all = owners
-        rows_all = jnp.concatenate([rows, belief[None, None, :]], axis=1)    # [1, R+1, Y]
+        return jnp.broadcast_to(st.corner[0], (r_n, st.corner.shape[1]))
+    return st.corner[own_all[:r_n]]
+
+
+def _backup_point(pm: Prepared, st: Bounds, x: Array, belief: Array, single_x: bool):
+    """Bellman backup of both bounds at (x, belief [Y]); also the successor data for sampling.
+
+    Successors are the L live (x', o) pairs of each action (`Prepared.live_x`), so a backup
+    scores A * L rows, not A * J * O: row (a, l) is the unnormalised belief
+    tau[a, l, y'] = p(x'_l, o_l, y' | x, b, a), owned by x'_l.
+    """
+    a_n, _, y_n, k_n, o_n, _ = pm.shape
+    l_n = pm.live_n
+    gamma = pm.discount
+    a_ix = jnp.arange(a_n)[:, None, None, None]
+    l_ix = jnp.arange(l_n)[None, None, None, :]
+    if pm.dense:   # X = 1, L = O: tau[a, o, y'] = sum_y b(y) T[a, y, y'] O[a, y', o]
+        pred = jnp.einsum("y,ayz->az", belief, pm.dense_t)                  # [A, Y']
+        tau = (pred[:, :, None] * pm.dense_o).transpose(0, 2, 1)             # [A, L, Y']
     else:
-        own_all = jnp.concatenate([owners, x[None]])                         # [J+1]
-        here_rows = jnp.zeros((1, r_n, y_n), rows.dtype).at[0, 0].set(belief)
-        rows_all = jnp.concatenate([rows, here_rows], axis=0)                # [J+1, R, Y]
+        pl = pm.prob_live[:, x]                                             # [A, Y, K, L]
+        ny = pm.next_y[:, x]                                                # [A, Y, K]
+        w = belief[None, :, None, None] * pl                                # [A, Y, K, L]
+        flat = (a_ix * l_n + l_ix) * y_n + ny[..., None]
+        tau = jnp.zeros(a_n * l_n * y_n, belief.dtype).at[flat.reshape(-1)].add(w.reshape(-1))
+        tau = tau.reshape(a_n, l_n, y_n)
+    psucc = tau.sum(-1)                                                     # [A, L]
+    live = psucc > 0
+    r_n = a_n * l_n
+    rows = tau.reshape(r_n, y_n)
+    # The node's own belief rides along as one more row (one chunk loop per bound, not two).
+    rows_all = jnp.concatenate([rows, belief[None]], axis=0)                 # [R+1, Y]
+    if single_x:   # one owner: its R+1 rows are scored against the flat buffer
+        own_all, rows_all = jnp.zeros(1, jnp.int32), rows_all[None]          # [1], [1, R+1, Y]
+        split = lambda v: (v[0, :r_n], v[0, r_n])
+    else:          # one owner per row
+        own_all = jnp.concatenate([pm.live_x[x].reshape(-1), x[None]])      # [R+1]
+        rows_all = rows_all[:, None, :]                                      # [R+1, 1, Y]
+        split = lambda v: (v[:r_n, 0], v[r_n, 0])
 
-    def split(v):   # [J or J+1, R(+1)] -> successors [J, R], value at the node []
-        if single_x:
-            return v[:, :r_n], v[0, r_n]
-        return v[:j_n], v[j_n, 0]
-
-    # Lower bound: best vector of owner x'_j for each successor.
+    # Lower bound: best vector of owner x'_l for each successor.
     lo_all, idx_all = _lower_best(st, own_all, rows_all, single_x)
     lo_val, lb_here = split(lo_all)
     lo_idx, _ = split(idx_all)
-    lo_succ = jnp.where(live, lo_val.reshape(j_n, a_n, o_n), 0.0)
-    chosen = st.lv[lo_idx.reshape(j_n, a_n, o_n)]                           # [J, A, O, Y]
+    lo_succ = jnp.where(live, lo_val.reshape(a_n, l_n), 0.0)
+    chosen = st.lv[lo_idx.reshape(a_n, l_n)]                                # [A, L, Y]
     reward = pm.reward[:, x]                                                # [A, Y]
     if pm.dense:   # g[a, y] = R + gamma sum_y' T[a, y, y'] sum_o O[a, y', o] chosen[a, o, y']
-        back = jnp.einsum("azo,aoz->az", pm.dense_o, chosen[0])             # [A, Y']
+        back = jnp.einsum("azo,aoz->az", pm.dense_o, chosen)                # [A, Y']
         g = reward + gamma * jnp.einsum("ayz,az->ay", pm.dense_t, back)     # [A, Y]
     else:
-        nxt = chosen[br[..., None], a_ix, o_ix, ny[..., None]]              # [A, Y, K, O]
-        g = reward + gamma * jnp.sum(po * nxt, axis=(-2, -1))              # [A, Y]
+        nxt = chosen[a_ix, l_ix, ny[..., None]]                             # [A, Y, K, L]
+        g = reward + gamma * jnp.sum(pl * nxt, axis=(-2, -1))              # [A, Y]
     rb = reward @ belief                                                    # [A]
-    q_low = rb + gamma * lo_succ.sum(axis=(0, 2))
+    q_low = rb + gamma * lo_succ.sum(axis=-1)
     a_low = jnp.argmax(q_low)
 
-    # Upper bound: sawtooth at every successor.
-    ub_val, ub_here = split(_upper_saw(st, own_all, rows_all, single_x))
-    ub_succ = jnp.where(live, ub_val.reshape(j_n, a_n, o_n), 0.0)
-    q_up = rb + gamma * ub_succ.sum(axis=(0, 2))
+    # Upper bound: sawtooth at the SAW_ROWS heaviest successors (and the node itself), the
+    # corner interpolation b . corner (itself a valid upper bound, the sawtooth only lowers it)
+    # at the others, so that a backup's sawtooth cost does not scale with A * L.
+    corner_val = jnp.einsum("ry,ry->r", rows, _corner_rows(st, own_all, single_x, r_n))
+    if SAW_ROWS < r_n:
+        _, top = jax.lax.top_k(psucc.reshape(-1), SAW_ROWS)                 # [S]
+        sel = jnp.concatenate([top, jnp.asarray([r_n], top.dtype)])         # [S+1] (+ node)
+        if single_x:
+            saw = _upper_saw(st, own_all, rows_all[:, sel], single_x)[0]     # [S+1]
+        else:
+            saw = _upper_saw(st, own_all[sel], rows_all[sel], single_x)[:, 0]
+        ub_val = corner_val.at[top].set(saw[:-1])
+        ub_here = saw[-1]
+    else:
+        ub_val, ub_here = split(_upper_saw(st, own_all, rows_all, single_x))
+    ub_succ = jnp.where(live, ub_val.reshape(a_n, l_n), 0.0)
+    q_up = rb + gamma * ub_succ.sum(axis=-1)
     return dict(tau=tau, psucc=psucc, lo_succ=lo_succ, ub_succ=ub_succ, q_low=q_low, q_up=q_up,
                 new_vec=g[a_low], new_act=a_low.astype(jnp.int32), new_low=q_low[a_low],
                 new_up=jnp.max(q_up), lb_here=lb_here, ub_here=ub_here)
@@ -280,6 +311,14 @@ def _insert_vectors(st: Bounds, vec, belief, act, owner, ok):
                       overflow=st.overflow | jnp.any(ok & ~written))
 
 
+def _inv_part(p):
+    return jnp.where(p > 0, 1.0 / jnp.where(p > 0, p, 1.0), 0.0)
+
+
+def _inf_part(p):
+    return jnp.where(p > 0, 0.0, jnp.inf).astype(p.dtype)
+
+
 def _insert_points(st: Bounds, belief, value, owner, ok):
     m_cap, p_cap = st.pb.shape[0], st.pidx.shape[1]
     if st.pidx.shape[0] == 1:
@@ -292,6 +331,8 @@ def _insert_points(st: Bounds, belief, value, owner, ok):
     pc = jnp.sum(norm * st.corner[owner], -1)
     return st.replace(
         pb=st.pb.at[tgt].set(norm, mode="drop"), pv=st.pv.at[tgt].set(value, mode="drop"),
+        pq=st.pq.at[tgt].set(_inv_part(norm), mode="drop"),
+        pz=st.pz.at[tgt].set(_inf_part(norm), mode="drop"),
         pc=st.pc.at[tgt].set(pc, mode="drop"), pown=st.pown.at[tgt].set(owner, mode="drop"),
         pidx=st.pidx.at[jnp.where(written, owner, st.pidx.shape[0]), slot].set(pos, mode="drop"),
         pcnt=st.pcnt.at[owner].add(written.astype(jnp.int32)),
@@ -354,16 +395,15 @@ def _round(pm: Prepared, st: Bounds, key: Array, root_p: Array, eps: Array, tol:
         gap = out["ub_here"] - out["lb_here"]
         q_up = out["q_up"] + 1e-6 * tol * jax.random.uniform(k_a, out["q_up"].shape)
         act = jnp.argmax(q_up, axis=-1)                                     # [B]
-        sel = lambda arr: jnp.take_along_axis(arr, act[:, None, None, None], axis=2)[:, :, 0]
+        sel = lambda arr: jnp.take_along_axis(arr, act[:, None, None], axis=1)[:, 0]   # [B, L]
         excess = (sel(out["ub_succ"]) - sel(out["lo_succ"])
-                  - sel(out["psucc"]) * (thresh / gamma)[:, None, None])  # [B, J, O]
-        excess = jnp.maximum(excess.reshape(trials, -1), 0.0)
+                  - sel(out["psucc"]) * (thresh / gamma)[:, None])                # [B, L]
+        excess = jnp.maximum(excess, 0.0)
         has = jnp.any(excess > 0, axis=-1)
         pick = jax.random.categorical(k_o, jnp.log(jnp.where(has[:, None], excess, 1.0)), axis=-1)
-        j_pick, o_pick = pick // o_n, pick % o_n
-        nb = out["tau"][rows, j_pick, act, o_pick]                          # [B, Y]
+        nb = out["tau"][rows, act, pick]                                    # [B, Y]
         nb = nb / jnp.maximum(nb.sum(-1, keepdims=True), 1e-30)
-        nx = pm.succ[xin, j_pick]
+        nx = pm.live_x[xin, act, pick]
         active = c["active"] & (gap > thresh) & has
         px = jnp.where(fwd, c["px"].at[t_safe].set(xin), c["px"])
         pb = jnp.where(fwd, c["pb"].at[t_safe].set(bin_), c["pb"])
@@ -433,16 +473,19 @@ def _build_state(pm: Prepared, vectors, points, corner: np.ndarray, n_cap, c_cap
         pidx[x, :pcnt[x]] = order[starts[x]:starts[x] + pcnt[x]]
     j = jnp.asarray
     return Bounds(lv=j(lv), lb=j(lb), la=j(la), lown=j(lown), ln=j(np.int32(n)), lidx=j(lidx),
-                  lcnt=j(lcnt), pb=j(pb), pv=j(pv), pc=j(pc), pown=j(pown), pn=j(np.int32(m)),
+                  lcnt=j(lcnt), pb=j(pb), pv=j(pv), pc=j(pc), pq=_inv_part(j(pb)), pz=_inf_part(j(pb)),
+                  pown=j(pown), pn=j(np.int32(m)),
                   pidx=j(pidx), pcnt=j(pcnt), corner=j(corner.astype(np.float32)),
                   overflow=j(False))
 
 
 def _host_contents(st: Bounds):
+    """The used rows of the buffers as NumPy arrays (whole buffers are copied and sliced on the
+    host: slicing on the device would compile a new program for every count)."""
     n, m = int(st.ln), int(st.pn)
-    vec = (np.asarray(st.lv[:n]), np.asarray(st.lb[:n]), np.asarray(st.la[:n]),
-           np.asarray(st.lown[:n]))
-    pts = (np.asarray(st.pb[:m]), np.asarray(st.pv[:m]), np.asarray(st.pown[:m]))
+    h = lambda a, k: np.asarray(a)[:k]
+    vec = (h(st.lv, n), h(st.lb, n), h(st.la, n), h(st.lown, n))
+    pts = (h(st.pb, m), h(st.pv, m), h(st.pown, m))
     return vec, pts
 
 
@@ -461,13 +504,45 @@ def _prune_vectors(vec, pts, initial_y: np.ndarray):
     return tuple(arr[keep] for arr in vec)
 
 
-def _prune_points(pts, cap_per_owner: int):
-    """Keep the newest points of each owner (dropping points only loosens a valid upper bound)."""
+def _prune_points(pts, corner: np.ndarray, block: int = 1024):
+    """Drop the upper-bound points that cannot lower the sawtooth bound anywhere.
+
+    Point i (belief p_i, value v_i, gain g_i = v_i - p_i . corner) contributes the term
+    phi_i(b) g_i, phi_i(b) = min_y b(y) / p_i(y). If another point j has
+    c_i + phi_j(p_i) g_j <= v_i (j's term at p_i is already as low as i's), then
+    phi_j(b) >= phi_i(b) phi_j(p_i) for every b, so with g_j <= 0 j's term is below i's
+    everywhere and i is redundant (lossless). Points with g_i >= 0 never help. Of mutually
+    redundant points (equal terms) the earliest is kept. Any subset of points is a valid bound.
+    pts = (beliefs [m, Y], values [m], owners [m])."""
     pb, pv, po = pts
+    if len(pv) == 0:
+        return pts
     keep = np.zeros(len(pv), bool)
     for x in np.unique(po):
         ids = np.nonzero(po == x)[0]
-        keep[ids[-cap_per_owner:]] = True
+        p = pb[ids].astype(np.float64)                                      # [P, Y]
+        gain = pv[ids] - p @ corner[x]                                       # [P]
+        useful = gain < 0
+        ids, p, gain = ids[useful], p[useful], gain[useful]
+        n = len(ids)
+        if n == 0:
+            continue
+        inv = np.where(p > 0, 1.0 / np.where(p > 0, p, 1.0), np.inf)        # [P, Y]
+        # phi[i, j] = phi_j(p_i) = min_y p_i(y) / p_j(y) over p_j(y) > 0
+        witnessed = np.zeros((n, n), bool)
+        block = max(1, min(block, int(4e6 // max(n * p.shape[1], 1))))
+        for s0 in range(0, n, block):
+            pi = p[s0:s0 + block]                                           # [b, Y]
+            phi = np.min(np.where(np.isfinite(inv)[None], pi[:, None, :] * np.where(
+                np.isfinite(inv), inv, 0.0)[None], np.inf), axis=-1)          # [b, P]
+            witnessed[s0:s0 + block] = phi * gain[None, :] <= gain[s0:s0 + block, None] + \
+                1e-7 * np.abs(gain[s0:s0 + block, None])
+        np.fill_diagonal(witnessed, False)
+        mutual = witnessed & witnessed.T
+        later = np.triu(np.ones((n, n), bool), 1)      # [i, j] with j > i
+        # i is removed if some j witnesses it, unless j is a mutual witness that comes later.
+        removed = np.any(witnessed & ~(mutual & later), axis=1)
+        keep[ids[~removed]] = True
     return pb[keep], pv[keep], po[keep]
 
 
@@ -631,12 +706,14 @@ def _solve(model, timeout, precision, progress, seed, trials, depth) -> SolveRes
     vec = _initial_vectors(pm, blind, initial_y)
     pts = (np.zeros((0, y_n), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int32))
     per_round = trials * depth
-    n_cap = _pow2(max(INIT_VECTORS, 2 * len(vec[2]) + 4 * per_round))
-    m_cap = _pow2(max(INIT_POINTS, 4 * per_round))
-    c_cap = _pow2(max(INIT_OWNER, 2 * np.bincount(vec[3], minlength=x_n).max()))
-    p_cap = INIT_OWNER
-    if single_x:
-        c_cap, p_cap = 1, 1            # unused: the X = 1 kernels read the flat buffers
+    budget = lambda per_row, most: min(most, 1 << max(int(BUFFER_BYTES // per_row).bit_length() - 1, 0))
+    n_cap = _pow2(max(min(INIT_VECTORS, budget(1, MAX_VECTORS)), budget(8 * y_n, MAX_VECTORS),
+                      len(vec[2]) + 2 * per_round))
+    m_cap = _pow2(max(min(INIT_POINTS, budget(1, MAX_POINTS)), budget(12 * y_n, MAX_POINTS),
+                      2 * per_round))
+    # Per-owner index tables as long as the totals (only the used chunks are ever gathered);
+    # unused for X = 1, whose kernels read the flat buffers.
+    c_cap, p_cap = (1, 1) if single_x else (n_cap, m_cap)
     st = _build_state(pm, vec, pts, corner, n_cap, c_cap, m_cap, p_cap)
     key = jax.random.PRNGKey(seed)
     history = []
@@ -648,7 +725,7 @@ def _solve(model, timeout, precision, progress, seed, trials, depth) -> SolveRes
         return lo, up, float(root_w @ lo), float(root_w @ up)
 
     lo_r, up_r, lower, upper = bounds_now()
-    pruned_at = PRUNE_MIN
+    pruned_at = pruned_pts = PRUNE_MIN
     round_times = []
     while True:
         now = time.perf_counter() - start
@@ -659,11 +736,11 @@ def _solve(model, timeout, precision, progress, seed, trials, depth) -> SolveRes
             progress(rec)
         if upper - lower <= precision or now >= timeout:
             break
-        prune = int(st.ln) > PRUNE_GROWTH * pruned_at
+        prune = int(st.ln) > PRUNE_GROWTH * pruned_at or int(st.pn) > PRUNE_GROWTH * pruned_pts
         shape_before = (st.lv.shape, st.pb.shape, st.lidx.shape, st.pidx.shape)
         st = _ensure_room(pm, st, initial_y, per_round, single_x, prune=prune)
         if prune:
-            pruned_at = max(int(st.ln), PRUNE_MIN)
+            pruned_at, pruned_pts = max(int(st.ln), PRUNE_MIN), max(int(st.pn), PRUNE_MIN)
         # A round cannot be interrupted: skip it if it would end past the timeout (estimated by
         # the last round, or by the first, compiling, round when the buffers grew).
         grew = (st.lv.shape, st.pb.shape, st.lidx.shape, st.pidx.shape) != shape_before
@@ -691,32 +768,27 @@ def _ensure_room(pm: Prepared, st: Bounds, initial_y, per_round: int, single_x: 
                  prune: bool = False) -> Bounds:
     """Prune and/or grow the buffers so that a round has room (recompiles only on growth).
 
-    prune: prune the vectors now even if there is room (keeps the per-backup cost down)."""
+    prune: prune vectors and points now even if there is room (keeps the per-backup cost down).
+    Per-owner index tables are as long as the total buffers, so only the totals ever grow."""
     n_cap, m_cap = st.lv.shape[0], st.pb.shape[0]
-    c_cap, p_cap = st.lidx.shape[1], st.pidx.shape[1]
     ln, pn = int(st.ln), int(st.pn)
-    lmax, pmax = int(st.lcnt.max()), int(st.pcnt.max())
     overflow = bool(st.overflow)
-    need_l = ln + per_round > n_cap or (not single_x and lmax > FILL_RATIO * c_cap)
-    need_p = pn + per_round > m_cap or (not single_x and pmax > FILL_RATIO * p_cap)
+    need_l = ln + per_round > n_cap
+    need_p = pn + per_round > m_cap
     if not (need_l or need_p or overflow or prune):
         return st
     vec, pts = _host_contents(st)
+    corner = np.asarray(st.corner)
+    if need_p:   # O(points^2): only to avoid growing the buffer (and recompiling)
+        pts = _prune_points(pts, corner)
     if need_l or overflow or prune:
         vec = _prune_vectors(vec, pts, initial_y)
-    x_n = st.lidx.shape[0]
-    cnt_l = np.bincount(vec[3], minlength=x_n).max()
     while len(vec[2]) + per_round > FILL_RATIO * n_cap:
         n_cap *= 2
-    if not single_x:
-        while cnt_l > FILL_RATIO * c_cap / 2 + 1:
-            c_cap *= 2
-        cnt_p = np.bincount(pts[2], minlength=x_n).max() if len(pts[1]) else 0
-        if cnt_p > FILL_RATIO * p_cap:
-            p_cap *= 2
     while len(pts[1]) + per_round > FILL_RATIO * m_cap:
         m_cap *= 2
-    return _build_state(pm, vec, pts, np.asarray(st.corner), n_cap, c_cap, m_cap, p_cap)
+    c_cap, p_cap = (1, 1) if single_x else (n_cap, m_cap)
+    return _build_state(pm, vec, pts, corner, n_cap, c_cap, m_cap, p_cap)
 
 
 def _export_alphas(st: Bounds, flat_map, blind) -> AlphaVectors:
