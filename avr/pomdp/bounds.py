@@ -53,6 +53,7 @@ class Prepared:
     dense_t: Array      # [A, Y, Y'] f32 dense transition when `dense` (X = 1), else [1, 1, 1]
     dense_o: Array      # [A, Y', O] f32 observation p(o | a, y') when `dense`, else [1, 1, 1]
     live_x: Array       # [X, A, L] int32  x' of the l-th live successor (x', o) of (x, a)
+    live_j: Array       # [X, A, L] int32  its position j in succ[x]
     prob_live: Array    # [A, X, Y, K, L] f32  prob_obs of slot k towards live successor l
     discount: float = struct.field(pytree_node=False)
     num_groups: int = struct.field(pytree_node=False)      # G: most distinct x' in one row
@@ -113,7 +114,7 @@ def prepare(model) -> Prepared:
         dense_o = obs[:, 0]
     else:
         dense_t = dense_o = np.zeros((1, 1, 1), np.float32)
-    live_x, prob_live = _live_successors(prob_obs, branch, succ, dense)
+    live_x, live_j, prob_live = _live_successors(prob_obs, branch, succ, dense)
     return Prepared(
         next_x=jnp.asarray(nx, jnp.int32), next_y=jnp.asarray(ny, jnp.int32),
         next_prob=jnp.asarray(p), prob_obs=jnp.asarray(prob_obs, jnp.float32),
@@ -121,7 +122,7 @@ def prepare(model) -> Prepared:
         succ=jnp.asarray(succ), group=jnp.asarray(group),
         initial_x=jnp.asarray(m.initial_x, jnp.float32),
         initial_y=jnp.asarray(m.initial_y, jnp.float32), dense_t=jnp.asarray(dense_t),
-        dense_o=jnp.asarray(dense_o), live_x=jnp.asarray(live_x),
+        dense_o=jnp.asarray(dense_o), live_x=jnp.asarray(live_x), live_j=jnp.asarray(live_j),
         prob_live=jnp.asarray(prob_live), discount=float(m.discount),
         num_groups=num_groups, singleton_groups=singleton, dense=dense)
 
@@ -131,12 +132,13 @@ def _live_successors(prob_obs: np.ndarray, branch: np.ndarray, succ: np.ndarray,
 
     A backup at (x, b) only needs these L rows per action instead of all J x O pairs (Tag with
     the robot observed: L = 3 of J x O = 150; RockSample: 2 of 12). Returns live_x [X, A, L] (x' of
-    each pair, x itself for padding) and prob_live [A, X, Y, K, L] (prob_obs of slot k towards
+    each pair, x itself for padding), live_j [X, A, L] (its position in succ[x]) and prob_live [A, X, Y, K, L] (prob_obs of slot k towards
     pair l; zero for padding). The dense path (X = 1) keeps all O observations as its rows."""
     a_n, x_n, y_n, k_n, o_n = prob_obs.shape
     j_n = succ.shape[1]
     if dense:
-        return np.zeros((1, a_n, o_n), np.int32), np.zeros((1, 1, 1, 1, 1), np.float32)
+        z = np.zeros((1, a_n, o_n), np.int32)
+        return z, z, np.zeros((1, 1, 1, 1, 1), np.float32)
     a_i, x_i, y_i, k_i, o_i = np.nonzero(prob_obs > 0)
     mask = np.zeros((a_n, x_n, j_n * o_n), bool)
     mask[a_i, x_i, branch[a_i, x_i, y_i, k_i] * o_n + o_i] = True
@@ -150,7 +152,8 @@ def _live_successors(prob_obs: np.ndarray, branch: np.ndarray, succ: np.ndarray,
         live_o[:, :, None, None, :], (a_n, x_n, y_n, k_n, l_n)), -1)        # [A, X, Y, K, L]
     hit = branch[..., None] == live_j[:, :, None, None, :]
     prob_live = np.where(hit & ok[:, :, None, None, :], po, 0.0).astype(np.float32)
-    return live_x.astype(np.int32), prob_live
+    live_j = np.where(ok, live_j, 0).transpose(1, 0, 2)                       # [X, A, L]
+    return live_x.astype(np.int32), live_j.astype(np.int32), prob_live
 
 
 def _value_scale(pm: Prepared) -> Array:

@@ -38,7 +38,7 @@ DEFAULT_TRIALS = 8
 DEFAULT_DEPTH = 64
 # Target gap of a trial = KAPPA * (current gap at b0), times a random factor in [KAPPA_SPREAD, 1]
 # per trial so that concurrent trials stop at different depths (SARSOP/HSVI: eps gamma^-t).
-KAPPA = 0.5
+KAPPA = 0.02
 KAPPA_SPREAD = 0.2
 # A backup is stored only if it moves the bound at its point by more than this times the value
 # scale (R_max - R_min) / (1 - discount) (a few f32 ulps of the largest values).
@@ -61,6 +61,8 @@ PRUNE_MIN = 64
 # A backup evaluates the sawtooth upper bound at its SAW_ROWS most probable successors (x', o)
 # only, and the cheaper corner interpolation at the others (Hallway: 32 of 105 rows).
 SAW_ROWS = 32
+# Upper-bound points kept per owner when pruning (0: no limit).
+OWNER_POINTS = 256
 # A flat POMDP is solved as the MOMDP of its observed blocks when the largest block is at least
 # this many times smaller than the state space.
 BLOCK_GAIN = 4
@@ -111,73 +113,86 @@ def _owner_rows(idx_table: Array, cnt: Array, owners: Array, total: Array, singl
     return (idx_table, owners), cnt[owners]
 
 
-def _chunk_ids(idx, start, size):
-    """Buffer rows start .. start + CHUNK - 1 of each owner -> [J, CHUNK] (or [CHUNK] flat).
+def _chunk_ids(idx, start, size=CHUNK):
+    """Buffer rows start .. start + size - 1 of each owner -> [J, size] (or [size] flat).
     Only the chunk is gathered, so per-owner capacities cost nothing until they are used."""
     if idx is None:
-        return start + jnp.arange(CHUNK)
+        return start + jnp.arange(size)
     table, owners = idx
-    return table[owners[:, None], start + jnp.arange(CHUNK)[None, :]]
+    return table[owners[:, None], start + jnp.arange(size)[None, :]]
 
 
-def _lower_best(st: Bounds, owners: Array, rows: Array, single_x: bool):
-    """Best lower-bound vector of owner j for each row. owners [J], rows [J, R, Y] (unnormalised)
-    -> value [J, R] (-inf if the owner has no vector), index [J, R] into st.lv."""
+def _point_chunk(y_n: int) -> int:
+    """Points per sawtooth chunk: fewer for long beliefs, whose chunk is a [R, CH, Y] array and
+    whose owners often hold only a few points (RockSample_11_11, Y = 2048: 4)."""
+    ch = CHUNK
+    while ch > 4 and ch * y_n > 8192:
+        ch //= 2
+    return ch
+
+
+def _lower_best(st: Bounds, owners: Array, rows: Array, row_owner: Array, single_x: bool):
+    """Best lower-bound vector of each row's owner. owners [J] (x values), rows [R, Y]
+    (unnormalised), row_owner [R] in [0, J) -> value [R] (-inf if the owner has no vector),
+    index [R] into st.lv.
+
+    Each chunk gathers CHUNK vectors per owner (not per row: many rows share an owner) and
+    scores all rows against all of them in one matrix product, then keeps each row's owner."""
     idx, cnt = _owner_rows(st.lidx, st.lcnt, owners, st.ln, single_x)
     n_chunks = (jnp.max(cnt) + CHUNK - 1) // CHUNK
-    j_n, r_n, _ = rows.shape
+    r_n = rows.shape[0]
+    cnt_r = cnt[row_owner]                                                     # [R]
 
     def body(i, carry):
         best, arg = carry
         start = i * CHUNK
         pos = jnp.arange(CHUNK) + start
-        ids = _chunk_ids(idx, start, CHUNK)
         if single_x:
             vals = jax.lax.dynamic_slice_in_dim(st.lv, start, CHUNK, axis=0)     # [CH, Y]
-            s = jnp.einsum("jry,cy->jrc", rows, vals)
-            ids = jnp.broadcast_to(ids, (j_n, CHUNK))
+            s = rows @ vals.T                                                  # [R, CH]
+            ids = jnp.broadcast_to(pos, (r_n, CHUNK))
         else:
-            s = jnp.einsum("jry,jcy->jrc", rows, st.lv[ids])                   # [J, R, CH]
-        s = jnp.where((pos[None] < cnt[:, None])[:, None, :], s, -jnp.inf)
-        k = jnp.argmax(s, axis=-1)                                             # [J, R]
-        m = jnp.take_along_axis(s, k[..., None], -1)[..., 0]
+            ids_j = _chunk_ids(idx, start, CHUNK)                              # [J, CH]
+            s_all = jnp.einsum("ry,jcy->rjc", rows, st.lv[ids_j])              # [R, J, CH]
+            s = jnp.take_along_axis(s_all, row_owner[:, None, None], axis=1)[:, 0]
+            ids = ids_j[row_owner]                                             # [R, CH]
+        s = jnp.where(pos[None] < cnt_r[:, None], s, -jnp.inf)
+        k = jnp.argmax(s, axis=-1)                                             # [R]
+        m = jnp.take_along_axis(s, k[:, None], -1)[:, 0]
         upd = m > best
-        return jnp.where(upd, m, best), jnp.where(upd, jnp.take_along_axis(ids, k, -1), arg)
+        return jnp.where(upd, m, best), jnp.where(upd, jnp.take_along_axis(ids, k[:, None], -1)[:, 0], arg)
 
-    init = (jnp.full((j_n, r_n), -jnp.inf, rows.dtype), jnp.zeros((j_n, r_n), jnp.int32))
+    init = (jnp.full((r_n,), -jnp.inf, rows.dtype), jnp.zeros((r_n,), jnp.int32))
     return jax.lax.fori_loop(0, n_chunks, body, init)
 
 
-def _min_ratio(rows, pq, pz):
-    """min_y rows[j, r, y] pq[j, c, y] + pz[j, c, y] -> [J, R, CH] (the sawtooth's phi)."""
-    return jnp.min(rows[:, :, None, :] * pq[:, None] + pz[:, None], axis=-1)
+def _upper_saw(st: Bounds, owners: Array, rows: Array, row_owner: Array, single_x: bool):
+    """Sawtooth upper bound (Hauskrecht 2000) of each row's owner at the unnormalised row.
 
-
-def _upper_saw(st: Bounds, owners: Array, rows: Array, single_x: bool):
-    """Sawtooth upper bound (Hauskrecht 2000) of owner j at each unnormalised row.
-
-    owners [J], rows [J, R, Y] -> [J, R]. Homogeneous of degree 1 in the row:
+    owners [J], rows [R, Y], row_owner [R] in [0, J) -> [R]. Homogeneous of degree 1 in the row:
     UB(b) = b . corner + min(0, min_i phi_i (v_i - p_i . corner)), phi_i = min_{p_i(y) > 0} b(y) / p_i(y).
     """
     idx, cnt = _owner_rows(st.pidx, st.pcnt, owners, st.pn, single_x)
-    n_chunks = (jnp.max(cnt) + CHUNK - 1) // CHUNK
-    corner = st.corner[owners]                                                 # [J, Y]
-    base = jnp.einsum("jry,jy->jr", rows, corner)
+    ch = _point_chunk(rows.shape[-1])
+    n_chunks = (jnp.max(cnt) + ch - 1) // ch
+    cnt_r = cnt[row_owner]
+    base = jnp.sum(rows * st.corner[owners][row_owner], -1)                    # [R]
 
     def body(i, low):
-        start = i * CHUNK
-        pos = jnp.arange(CHUNK) + start
+        start = i * ch
+        pos = jnp.arange(ch) + start
         if single_x:
-            sl = lambda a: jax.lax.dynamic_slice_in_dim(a, start, CHUNK, axis=0)[None]
-            pq, pz, gain_c = sl(st.pq), sl(st.pz), sl(st.pv) - sl(st.pc)      # [1, CH, (Y)]
-        else:
-            ids = _chunk_ids(idx, start, CHUNK)
-            pq, pz, gain_c = st.pq[ids], st.pz[ids], st.pv[ids] - st.pc[ids]   # [J, CH, (Y)]
-        ratio = _min_ratio(rows, pq, pz)                                       # [J, R, CH]
-        ok = (pos[None] < cnt[:, None])[:, None, :]
+            sl = lambda a: jax.lax.dynamic_slice_in_dim(a, start, ch, axis=0)
+            pq, pz, gain = sl(st.pq)[None], sl(st.pz)[None], (sl(st.pv) - sl(st.pc))[None]
+        else:   # gather per owner, then pick each row's owner from the small chunk
+            ids_j = _chunk_ids(idx, start, ch)                                 # [J, CH]
+            pq, pz = st.pq[ids_j][row_owner], st.pz[ids_j][row_owner]          # [R, CH, Y]
+            gain = (st.pv[ids_j] - st.pc[ids_j])[row_owner]                    # [R, CH]
+        ratio = jnp.min(rows[:, None, :] * pq + pz, axis=-1)                   # [R, CH]
+        ok = pos[None] < cnt_r[:, None]
         # Dropping a point only loosens the bound, so non-finite terms are skipped, not kept.
-        gain = jnp.where(ok & jnp.isfinite(ratio), ratio * gain_c[:, None, :], 0.0)
-        return jnp.minimum(low, jnp.min(gain, axis=-1))
+        term = jnp.where(ok & jnp.isfinite(ratio), ratio * gain, 0.0)
+        return jnp.minimum(low, jnp.min(term, axis=-1))
 
     low = jax.lax.fori_loop(0, n_chunks, body, jnp.zeros(base.shape, rows.dtype))
     return base + low
@@ -185,13 +200,6 @@ def _upper_saw(st: Bounds, owners: Array, rows: Array, single_x: bool):
 
 # ----------------------------------------------------------------------------------------------
 # The backup kernel at one belief point.
-
-def _corner_rows(st: Bounds, own_all: Array, single_x: bool, r_n: int) -> Array:
-    """Corner upper-bound vector of each successor row's owner -> [R, Y]."""
-    if single_x:
-        return jnp.broadcast_to(st.corner[0], (r_n, st.corner.shape[1]))
-    return st.corner[own_all[:r_n]]
-
 
 def _backup_point(pm: Prepared, st: Bounds, x: Array, belief: Array, single_x: bool):
     """Bellman backup of both bounds at (x, belief [Y]); also the successor data for sampling.
@@ -221,18 +229,17 @@ def _backup_point(pm: Prepared, st: Bounds, x: Array, belief: Array, single_x: b
     rows = tau.reshape(r_n, y_n)
     # The node's own belief rides along as one more row (one chunk loop per bound, not two).
     rows_all = jnp.concatenate([rows, belief[None]], axis=0)                 # [R+1, Y]
-    if single_x:   # one owner: its R+1 rows are scored against the flat buffer
-        own_all, rows_all = jnp.zeros(1, jnp.int32), rows_all[None]          # [1], [1, R+1, Y]
-        split = lambda v: (v[0, :r_n], v[0, r_n])
-    else:          # one owner per row
-        own_all = jnp.concatenate([pm.live_x[x].reshape(-1), x[None]])      # [R+1]
-        rows_all = rows_all[:, None, :]                                      # [R+1, 1, Y]
-        split = lambda v: (v[:r_n, 0], v[r_n, 0])
+    if single_x:   # one owner
+        own_all, row_own = jnp.zeros(1, jnp.int32), jnp.zeros(r_n + 1, jnp.int32)
+    else:          # the J successors of x, then x itself for the node's row
+        own_all = jnp.concatenate([pm.succ[x], x[None]])                     # [J+1]
+        row_own = jnp.concatenate([pm.live_j[x].reshape(-1),
+                                   jnp.asarray([pm.succ.shape[1]], jnp.int32)])   # [R+1]
 
     # Lower bound: best vector of owner x'_l for each successor.
-    lo_all, idx_all = _lower_best(st, own_all, rows_all, single_x)
-    lo_val, lb_here = split(lo_all)
-    lo_idx, _ = split(idx_all)
+    lo_all, idx_all = _lower_best(st, own_all, rows_all, row_own, single_x)
+    lo_val, lb_here = lo_all[:r_n], lo_all[r_n]
+    lo_idx = idx_all[:r_n]
     lo_succ = jnp.where(live, lo_val.reshape(a_n, l_n), 0.0)
     chosen = st.lv[lo_idx.reshape(a_n, l_n)]                                # [A, L, Y]
     reward = pm.reward[:, x]                                                # [A, Y]
@@ -249,18 +256,16 @@ def _backup_point(pm: Prepared, st: Bounds, x: Array, belief: Array, single_x: b
     # Upper bound: sawtooth at the SAW_ROWS heaviest successors (and the node itself), the
     # corner interpolation b . corner (itself a valid upper bound, the sawtooth only lowers it)
     # at the others, so that a backup's sawtooth cost does not scale with A * L.
-    corner_val = jnp.einsum("ry,ry->r", rows, _corner_rows(st, own_all, single_x, r_n))
+    corner_val = jnp.sum(rows * st.corner[own_all][row_own[:r_n]], -1)      # [R]
     if SAW_ROWS < r_n:
         _, top = jax.lax.top_k(psucc.reshape(-1), SAW_ROWS)                 # [S]
         sel = jnp.concatenate([top, jnp.asarray([r_n], top.dtype)])         # [S+1] (+ node)
-        if single_x:
-            saw = _upper_saw(st, own_all, rows_all[:, sel], single_x)[0]     # [S+1]
-        else:
-            saw = _upper_saw(st, own_all[sel], rows_all[sel], single_x)[:, 0]
+        saw = _upper_saw(st, own_all, rows_all[sel], row_own[sel], single_x)
         ub_val = corner_val.at[top].set(saw[:-1])
         ub_here = saw[-1]
     else:
-        ub_val, ub_here = split(_upper_saw(st, own_all, rows_all, single_x))
+        saw = _upper_saw(st, own_all, rows_all, row_own, single_x)
+        ub_val, ub_here = saw[:r_n], saw[r_n]
     ub_succ = jnp.where(live, ub_val.reshape(a_n, l_n), 0.0)
     q_up = rb + gamma * ub_succ.sum(axis=-1)
     return dict(tau=tau, psucc=psucc, lo_succ=lo_succ, ub_succ=ub_succ, q_low=q_low, q_up=q_up,
@@ -430,9 +435,9 @@ def _round(pm: Prepared, st: Bounds, key: Array, root_p: Array, eps: Array, tol:
 def _root_bounds(pm: Prepared, st: Bounds, roots: Array, *, single_x: bool):
     """Bounds at (x, initial_y[x]) for each root x [R] -> lower [R], upper [R]."""
     def one(x):
-        here = pm.initial_y[x][None, None, :]
-        return (_lower_best(st, x[None], here, single_x)[0][0, 0],
-                _upper_saw(st, x[None], here, single_x)[0, 0])
+        here, zero = pm.initial_y[x][None, :], jnp.zeros(1, jnp.int32)
+        return (_lower_best(st, x[None], here, zero, single_x)[0][0],
+                _upper_saw(st, x[None], here, zero, single_x)[0])
     return jax.vmap(one)(roots)
 
 
@@ -543,6 +548,17 @@ def _prune_points(pts, corner: np.ndarray, block: int = 1024):
         # i is removed if some j witnesses it, unless j is a mutual witness that comes later.
         removed = np.any(witnessed & ~(mutual & later), axis=1)
         keep[ids[~removed]] = True
+    return pb[keep], pv[keep], po[keep]
+
+
+def _newest_points(pts, cap: int):
+    """Keep the newest `cap` points of each owner: the upper bound only falls over time, so old
+    points are the likeliest to be superseded (any subset of points is a valid upper bound)."""
+    pb, pv, po = pts
+    keep = np.zeros(len(pv), bool)
+    for x in np.unique(po):
+        ids = np.nonzero(po == x)[0]
+        keep[ids[-cap:]] = True
     return pb[keep], pv[keep], po[keep]
 
 
@@ -781,6 +797,8 @@ def _ensure_room(pm: Prepared, st: Bounds, initial_y, per_round: int, single_x: 
     corner = np.asarray(st.corner)
     if need_p:   # O(points^2): only to avoid growing the buffer (and recompiling)
         pts = _prune_points(pts, corner)
+    if (need_p or prune) and OWNER_POINTS:
+        pts = _newest_points(pts, OWNER_POINTS)
     if need_l or overflow or prune:
         vec = _prune_vectors(vec, pts, initial_y)
     while len(vec[2]) + per_round > FILL_RATIO * n_cap:
