@@ -156,7 +156,24 @@ def _model_arg(args) -> Path:
     return _existing_file(args.file)
 
 
+def _compile_cache() -> None:
+    """Keep jit-compiled kernels across runs (JAX's persistent compilation cache): a second solve
+    of the same problem sizes skips the compile, which is seconds of a short timeout on a CPU.
+    The folder is $AVR_JAX_CACHE, else ~/.cache/avr/jax; AVR_JAX_CACHE=off disables it."""
+    import jax
+    where = os.environ.get("AVR_JAX_CACHE", str(Path.home() / ".cache" / "avr" / "jax"))
+    if where.lower() in ("", "0", "off", "none") or jax.config.jax_compilation_cache_dir:
+        return
+    try:
+        Path(where).mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return                                 # read-only home: just compile every time
+    jax.config.update("jax_compilation_cache_dir", where)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
 def _solve(path: Path, timeout: float, precision: float, seed: int, policy_out, quiet=False):
+    _compile_cache()
     from avr.pomdp.solver import solve
     model = _load_model(path)
     sizes = model_sizes(model)
@@ -223,6 +240,7 @@ def _check_policy(model, alphas, policy_path) -> None:
 
 
 def _simulate(model, alphas, policy_path, episodes, horizon, seed, lookahead) -> dict:
+    _compile_cache()
     import jax
     from avr.pomdp.policy import PolicyError, uncovered_x
     from avr.pomdp.simulate import simulate

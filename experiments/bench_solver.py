@@ -168,7 +168,10 @@ def main(argv=None) -> int:
     files = sorted(p for p in args.benchmarks.iterdir() if p.suffix in (".pomdp", ".pomdpx"))
     wanted = [w.strip() for w in args.problems.split(",") if w.strip()]
     if wanted:
-        files = [p for p in files if any(w == p.name or w in p.name for w in wanted)]
+        names = {p.name for p in files}
+        # A full file name matches only that file; anything else matches as a substring.
+        files = [p for p in files if any(w == p.name or (w not in names and w in p.name)
+                                         for w in wanted)]
         if not files:
             ap.error(f"--problems {args.problems!r} matches no file in {args.benchmarks}")
     missing = [p.name for p in files if p.name not in ref]
