@@ -57,6 +57,7 @@ class Prepared:
     prob_live: Array    # [A, X, Y, K, L] f32  prob_obs of slot k towards live successor l
     discount: float = struct.field(pytree_node=False)
     num_groups: int = struct.field(pytree_node=False)      # G: most distinct x' in one row
+    single_succ: bool = struct.field(pytree_node=False)  # every (x, a) leads to one x' only
     singleton_groups: bool = struct.field(pytree_node=False)  # every live group has one slot
     dense: bool = struct.field(pytree_node=False)  # flat and small: backups use dense matmuls
 
@@ -115,6 +116,8 @@ def prepare(model) -> Prepared:
     else:
         dense_t = dense_o = np.zeros((1, 1, 1), np.float32)
     live_x, live_j, prob_live = _live_successors(prob_obs, branch, succ, dense)
+    # Every live successor pair of an (x, a) has the same x' (deterministic x-moves).
+    single_succ = (not dense) and _one_successor(live_x, prob_live)
     return Prepared(
         next_x=jnp.asarray(nx, jnp.int32), next_y=jnp.asarray(ny, jnp.int32),
         next_prob=jnp.asarray(p), prob_obs=jnp.asarray(prob_obs, jnp.float32),
@@ -124,7 +127,15 @@ def prepare(model) -> Prepared:
         initial_y=jnp.asarray(m.initial_y, jnp.float32), dense_t=jnp.asarray(dense_t),
         dense_o=jnp.asarray(dense_o), live_x=jnp.asarray(live_x), live_j=jnp.asarray(live_j),
         prob_live=jnp.asarray(prob_live), discount=float(m.discount),
-        num_groups=num_groups, singleton_groups=singleton, dense=dense)
+        num_groups=num_groups, singleton_groups=singleton, dense=dense,
+        single_succ=single_succ)
+
+
+def _one_successor(live_x: np.ndarray, prob_live: np.ndarray) -> bool:
+    """True if, for every (x, a), all live pairs l (some positive prob_live) share one x'."""
+    ok = (prob_live > 0).any(axis=(2, 3)).transpose(1, 0, 2)                 # [X, A, L]
+    first = live_x[..., :1]                                                  # live pairs come first
+    return bool(np.all(~ok | (live_x == first)))
 
 
 def _live_successors(prob_obs: np.ndarray, branch: np.ndarray, succ: np.ndarray, dense: bool):

@@ -166,6 +166,30 @@ def _lower_best(st: Bounds, owners: Array, rows: Array, row_owner: Array, single
     return jax.lax.fori_loop(0, n_chunks, body, init)
 
 
+def _lower_by_action(st: Bounds, owners: Array, rows: Array):
+    """`_lower_best` when all rows of action a have one owner: owners [A], rows [A, L, Y] ->
+    value [A, L], index [A, L]. Costs A * L * (vectors of the owner) * Y, however many distinct
+    successors x has (the AOR planner: every viewpoint is a successor)."""
+    idx, cnt = _owner_rows(st.lidx, st.lcnt, owners, st.ln, False)
+    n_chunks = (jnp.max(cnt) + CHUNK - 1) // CHUNK
+    a_n, l_n, _ = rows.shape
+
+    def body(i, carry):
+        best, arg = carry
+        start = i * CHUNK
+        pos = jnp.arange(CHUNK) + start
+        ids = _chunk_ids(idx, start, CHUNK)                                    # [A, CH]
+        s = jnp.einsum("aly,acy->alc", rows, st.lv[ids])                       # [A, L, CH]
+        s = jnp.where((pos[None] < cnt[:, None])[:, None, :], s, -jnp.inf)
+        k = jnp.argmax(s, axis=-1)                                             # [A, L]
+        m = jnp.take_along_axis(s, k[..., None], -1)[..., 0]
+        upd = m > best
+        return jnp.where(upd, m, best), jnp.where(upd, jnp.take_along_axis(ids, k, -1), arg)
+
+    init = (jnp.full((a_n, l_n), -jnp.inf, rows.dtype), jnp.zeros((a_n, l_n), jnp.int32))
+    return jax.lax.fori_loop(0, n_chunks, body, init)
+
+
 def _upper_saw(st: Bounds, owners: Array, rows: Array, row_owner: Array, single_x: bool):
     """Sawtooth upper bound (Hauskrecht 2000) of each row's owner at the unnormalised row.
 
@@ -237,11 +261,17 @@ def _backup_point(pm: Prepared, st: Bounds, x: Array, belief: Array, single_x: b
                                    jnp.asarray([pm.succ.shape[1]], jnp.int32)])   # [R+1]
 
     # Lower bound: best vector of owner x'_l for each successor.
-    lo_all, idx_all = _lower_best(st, own_all, rows_all, row_own, single_x)
-    lo_val, lb_here = lo_all[:r_n], lo_all[r_n]
-    lo_idx = idx_all[:r_n]
+    if pm.single_succ and not single_x:
+        # Each action leads to one x': score its L rows against that owner's vectors only.
+        lo_val, lo_idx = _lower_by_action(st, pm.live_x[x, :, 0], tau)       # [A, L]
+        lb_here = _lower_best(st, x[None], belief[None], jnp.zeros(1, jnp.int32), False)[0][0]
+    else:
+        lo_all, idx_all = _lower_best(st, own_all, rows_all, row_own, single_x)
+        lo_val, lb_here = lo_all[:r_n], lo_all[r_n]
+        lo_idx = idx_all[:r_n]
     lo_succ = jnp.where(live, lo_val.reshape(a_n, l_n), 0.0)
-    chosen = st.lv[lo_idx.reshape(a_n, l_n)]                                # [A, L, Y]
+    lo_idx = lo_idx.reshape(a_n, l_n)
+    chosen = st.lv[lo_idx]                                                  # [A, L, Y]
     reward = pm.reward[:, x]                                                # [A, Y]
     if pm.dense:   # g[a, y] = R + gamma sum_y' T[a, y, y'] sum_o O[a, y', o] chosen[a, o, y']
         back = jnp.einsum("azo,aoz->az", pm.dense_o, chosen)                # [A, Y']
