@@ -32,8 +32,10 @@ cost:
   move_fixed: 0.05
   move_per_m: 0.5
 proposed:
-  lambda_m: 0.05
-  lambda_e: 0.3
+  # Half the small config's weights: with 23 classes the evidence per view is weaker, and at
+  # 0.05 / 0.3 the proposed planner stops too early (accuracy 0.85 vs NVP 0.95; docs/aor.md).
+  lambda_m: 0.025
+  lambda_e: 0.15
 solver:
   timeout: 60.0
   precision: 0.001
