@@ -39,6 +39,8 @@ DEFAULT_DEPTH = 64
 # Target gap of a trial = KAPPA * (current gap at b0), times a random factor in [KAPPA_SPREAD, 1]
 # per trial so that concurrent trials stop at different depths (SARSOP/HSVI: eps gamma^-t).
 KAPPA = 0.02
+# Probability per step that a trial other than the first takes a random plausible action.
+EXPLORE = 0.2
 KAPPA_SPREAD = 0.2
 # A backup is stored only if it moves the bound at its point by more than this times the value
 # scale (R_max - R_min) / (1 - discount) (a few f32 ulps of the largest values).
@@ -430,6 +432,16 @@ def _round(pm: Prepared, st: Bounds, key: Array, root_p: Array, eps: Array, tol:
         gap = out["ub_here"] - out["lb_here"]
         q_up = out["q_up"] + 1e-6 * tol * jax.random.uniform(k_a, out["q_up"].shape)
         act = jnp.argmax(q_up, axis=-1)                                     # [B]
+        if EXPLORE > 0:
+            # Parallel trials from one root would retrace one path: trials 1.. sometimes take
+            # another action that may still be optimal (upper Q >= best lower Q). Trial 0 stays
+            # upper-bound greedy; the bounds are valid whatever the sampling.
+            k_x, k_r = jax.random.split(jax.random.fold_in(k_a, 1))
+            plausible = out["q_up"] >= jnp.max(out["q_low"], axis=-1, keepdims=True)
+            other = jax.random.categorical(k_r, jnp.where(plausible, 0.0, -jnp.inf), axis=-1)
+            explore = (rows > 0) & (jax.random.uniform(k_x, (trials,)) < EXPLORE) & \
+                jnp.any(plausible, axis=-1)
+            act = jnp.where(explore, other, act)
         sel = lambda arr: jnp.take_along_axis(arr, act[:, None, None], axis=1)[:, 0]   # [B, L]
         excess = (sel(out["ub_succ"]) - sel(out["lo_succ"])
                   - sel(out["psucc"]) * (thresh / gamma)[:, None])                # [B, L]
