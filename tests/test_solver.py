@@ -215,6 +215,25 @@ def test_blind_and_fib_match_numpy(make):
     np.testing.assert_allclose(fib, numpy_fib(model), atol=2e-5 * scale)
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_momdp_fib_matches_numpy_with_observed_next_x(seed):
+    """FIB of a MOMDP (the live-pair path) = the flat FIB whose observation is (x', o)."""
+    model = random_momdp(seed, x=3, y=2, a=2, o=2, discount=0.8)
+    flat = to_flat(model)
+    t, z, r = dense_arrays(flat)                                   # [A,S,S], [A,S,O], [A,S]
+    x_n, y_n = 3, 2
+    x_of = np.repeat(np.arange(x_n), y_n)                          # x of each flat state s'
+    z_xo = np.zeros(z.shape[:2] + (x_n * z.shape[-1],))
+    for xp in range(x_n):
+        z_xo[:, x_of == xp, xp * z.shape[-1]:(xp + 1) * z.shape[-1]] = z[:, x_of == xp]
+    ref = numpy_fib(make_pomdp(t, z_xo, r, model.discount, np.asarray(flat.initial_belief)))
+    pm = prepare(model)
+    assert not pm.dense
+    got = np.asarray(fib_upper(pm)).reshape(2, x_n * y_n)
+    scale = np.abs(r).max() / (1 - model.discount)
+    np.testing.assert_allclose(got, ref, atol=2e-5 * scale)
+
+
 def test_blind_fib_bracket_exact_value():
     model = random_pomdp(3, discount=0.5)
     h = 16
@@ -287,6 +306,79 @@ def test_momdp_against_exact_vi_of_flat_equivalent(monkeypatch):
     assert caps[-1][0] > caps[0][0] or caps[-1][1] > caps[0][1], "buffers never grew"
     assert set(np.asarray(res.alphas.x).tolist()) <= {0, 1}
     assert res.alphas.values.shape[1] == 2                          # vectors over y only
+
+
+def hidden_ring(x_n=4, discount=0.6):
+    """Flat POMDP, s = 2 x + y: a position x on a ring, unknown at the start and observed from the
+    first step on (the observation is (x', noisy y)), and a static bit y. Actions: move, sense
+    (accuracy 0.6 .. 0.95 growing with x), declare y = 0, declare y = 1 (+2 right, -5 wrong)."""
+    s_n = 2 * x_n
+    t = np.zeros((4, s_n, s_n))
+    z = np.zeros((4, s_n, 2 * x_n))
+    r = np.zeros((4, s_n))
+    acc = np.linspace(0.6, 0.95, x_n)
+    for x in range(x_n):
+        for y in range(2):
+            s = 2 * x + y
+            t[0, s, 2 * ((x + 1) % x_n) + y] = 1.0
+            t[1:, s, s] = 1.0
+            for a in range(4):
+                q = acc[x] if a == 1 else 0.5
+                z[a, s, 2 * x + y], z[a, s, 2 * x + 1 - y] = q, 1 - q
+            r[:, s] = [-0.5, -0.2] + ([2.0, -5.0] if y == 0 else [-5.0, 2.0])
+    return make_pomdp(t, z, r, discount, np.full(s_n, 1.0 / s_n))
+
+
+def lookahead_bracket(model, belief, depth):
+    """(lower, upper) on V*(belief): the depth-`depth` belief tree with NumPy blind / FIB values
+    at the leaves (both valid bounds, so the tree values are too)."""
+    t, z, r = dense_arrays(model)
+    gamma = model.discount
+    leaf_lo, leaf_up = numpy_blind(model), numpy_fib(model)
+    memo = {}
+
+    def v(b, d):
+        key = (tuple(np.round(b, 12)), d)
+        if key not in memo:
+            if d == 0:
+                memo[key] = np.array([(leaf_lo @ b).max(), (leaf_up @ b).max()])
+            else:
+                best = np.full(2, -np.inf)
+                for a in range(t.shape[0]):
+                    pred, q = b @ t[a], np.full(2, r[a] @ b)
+                    for o in range(z.shape[-1]):
+                        joint = pred * z[a, :, o]
+                        p = joint.sum()
+                        if p > 1e-12:
+                            q = q + gamma * p * v(joint / p, d - 1)
+                    best = np.maximum(best, q)
+                memo[key] = best
+        return memo[key]
+    return v(np.asarray(belief, np.float64), depth)
+
+
+def test_root_split_when_b0_spans_blocks():
+    """b0 spans the blocks that every later belief stays inside (TagAvoid.pomdp's structure):
+    the first step is backed up on the flat b0, the rest solved per block. Bounds against a
+    belief-tree bracket at b0, and every exported vector (block vectors padded outside their
+    block, plus the root vector) a valid lower bound at mixed beliefs too."""
+    model = hidden_ring()
+    assert len(solver_mod.observed_blocks(model)[2]) == 1
+    succ, _ = solver_mod.root_successors(model)
+    seeds = [np.nonzero(tau > 0)[0] for *_, tau in succ]
+    assert sorted(solver_mod.observed_blocks(model, seeds=seeds)[2]) == [2, 2, 2, 2]
+    b0 = np.asarray(model.initial_belief)
+    lo, up = lookahead_bracket(model, b0, 6)
+    assert up - lo < 0.1                                           # the bracket is informative
+    res = solve(model, timeout=120, precision=1e-3)
+    assert res.lower <= res.upper <= res.lower + 1e-3 + 1e-6
+    assert res.lower <= up + 1e-4 and res.upper >= lo - 1e-4
+    vals = np.asarray(res.alphas.values, np.float64)
+    assert vals.shape[1] == model.num_states
+    np.testing.assert_allclose((vals @ b0).max(), res.lower, atol=1e-4)
+    rng = np.random.default_rng(0)
+    for b in rng.dirichlet(np.full(model.num_states, 0.5), size=8):
+        assert (vals @ b).max() <= lookahead_bracket(model, b, 4)[1] + 1e-4
 
 
 def test_rejects_undiscounted():

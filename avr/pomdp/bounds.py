@@ -226,6 +226,19 @@ def fib_upper(pm: Prepared, max_iters: int = BOUND_MAX_ITERS) -> Array:
             return pm.reward + pm.discount * jnp.sum(pm.next_prob * v[pm.next_x, pm.next_y], -1)
         return _iterate(step, init, scale, max_iters, pm.discount)
 
+    if not pm.dense:
+        # The live (x', o) pairs of each (x, a) are FIB's groups: L of them instead of G x O
+        # (TagAvoid as blocks: 18 s -> under a second).
+        def step_live(q):
+            def per_next_action(a2, best):
+                qn = q[a2][pm.next_x, pm.next_y]                              # [A, X, Y, K]
+                return jnp.maximum(best, jnp.einsum("axykl,axyk->axyl", pm.prob_live, qn))
+            best = jax.lax.fori_loop(0, a_n, per_next_action,
+                                     jnp.full(pm.prob_live.shape[:3] + pm.prob_live.shape[-1:],
+                                              -jnp.inf))
+            return pm.reward + pm.discount * jnp.sum(best, axis=-1)
+        return _iterate(step_live, init, scale, max_iters, pm.discount)
+
     onehot = jax.nn.one_hot(pm.group, pm.num_groups, dtype=pm.prob_obs.dtype)  # [A,X,Y,K,G]
 
     def step(q):

@@ -392,9 +392,13 @@ def _backup_batch(pm: Prepared, st: Bounds, x, beliefs, valid, tol, single_x):
 # One round: B forward trials from the roots, then backups along the paths in reverse.
 
 @partial(jax.jit, static_argnames=("trials", "depth", "single_x"), donate_argnames=("st",))
-def _round(pm: Prepared, st: Bounds, key: Array, root_p: Array, eps: Array, tol: Array,
-           *, trials: int, depth: int, single_x: bool):
+def _round(pm: Prepared, st: Bounds, key: Array, start_p: Array, start_x: Array,
+           start_b: Array, eps: Array, tol: Array, *, trials: int, depth: int, single_x: bool):
     """B forward trials, then backups along their paths deepest first.
+
+    Trial roots are drawn from R start nodes (start_x [R], start_b [R, Y]) with probabilities
+    proportional to start_p [R]: the (x, initial_y[x]) of b0, or for a root-split flat problem
+    the successors (x', tau) of b0.
 
     One while_loop runs both phases so that the backup kernel is traced (and compiled) once:
     steps 0..t_end-1 walk forward, the following t_end steps back up path[t_end-1 .. 0].
@@ -402,8 +406,8 @@ def _round(pm: Prepared, st: Bounds, key: Array, root_p: Array, eps: Array, tol:
     a_n, x_n, y_n, k_n, o_n, j_n = pm.shape
     gamma = pm.discount
     key, k_root, k_eps = jax.random.split(key, 3)
-    x0 = jax.random.categorical(k_root, jnp.log(root_p), shape=(trials,)).astype(jnp.int32)
-    b0 = pm.initial_y[x0]
+    i0 = jax.random.categorical(k_root, jnp.log(start_p), shape=(trials,))
+    x0, b0 = start_x[i0].astype(jnp.int32), start_b[i0]
     eps_t = eps * jax.random.uniform(k_eps, (trials,), minval=KAPPA_SPREAD, maxval=1.0)
     rows = jnp.arange(trials)
 
@@ -474,13 +478,13 @@ def _round(pm: Prepared, st: Bounds, key: Array, root_p: Array, eps: Array, tol:
 
 
 @partial(jax.jit, static_argnames=("single_x",))
-def _root_bounds(pm: Prepared, st: Bounds, roots: Array, *, single_x: bool):
-    """Bounds at (x, initial_y[x]) for each root x [R] -> lower [R], upper [R]."""
-    def one(x):
-        here, zero = pm.initial_y[x][None, :], jnp.zeros(1, jnp.int32)
+def _start_bounds(pm: Prepared, st: Bounds, xs: Array, beliefs: Array, *, single_x: bool):
+    """Bounds at the nodes (xs [R], beliefs [R, Y]) -> lower [R], upper [R]."""
+    def one(x, b):
+        here, zero = b[None, :], jnp.zeros(1, jnp.int32)
         return (_lower_best(st, x[None], here, zero, single_x)[0][0],
                 _upper_saw(st, x[None], here, zero, single_x)[0])
-    return jax.vmap(one)(roots)
+    return jax.vmap(one)(xs, beliefs)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -536,16 +540,18 @@ def _host_contents(st: Bounds):
     return vec, pts
 
 
-def _prune_vectors(vec, pts, initial_y: np.ndarray):
+def _prune_vectors(vec, pts, starts):
     """Keep, per owner, the vectors that are best at some witness belief: the beliefs the vectors
-    were created at, the owner's upper-bound points and its initial belief. Any subset of valid
-    lower-bound vectors is still a valid lower bound; each owner keeps at least one vector."""
+    were created at, the owner's upper-bound points and the trial start nodes it owns
+    (starts = (x [R], belief [R, Y])). Any subset of valid lower-bound vectors is still a valid
+    lower bound; each owner keeps at least one vector."""
     lv, lb, la, lo = vec
     pb, _, po = pts
+    sx, sb = starts
     keep = np.zeros(len(la), bool)
     for x in np.unique(lo):
         ids = np.nonzero(lo == x)[0]
-        wit = np.concatenate([lb[ids], pb[po == x], initial_y[x][None]], 0)
+        wit = np.concatenate([lb[ids], pb[po == x], sb[sx == x]], 0)
         best = np.argmax(wit @ lv[ids].T, axis=1)
         keep[ids[np.unique(best)]] = True
     return tuple(arr[keep] for arr in vec)
@@ -620,11 +626,11 @@ def _dominance_filter(values: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 # Flat POMDPs with hidden determinism: find blocks that always contain the belief's support.
 
-def observed_blocks(model: POMDP):
+def observed_blocks(model: POMDP, seeds=None):
     """Finest partition of the states such that the support of every reachable belief lies in
-    one block: b0's support is one block, and for each block, action and observation all
-    successors with positive probability lie in one block. Returns block [S] int32, index [S]
-    int32 (position inside the block) and the block sizes."""
+    one block: each seed (default: b0's support) is inside one block, and for each block,
+    action and observation all successors with positive probability lie in one block. Returns
+    block [S] int32, index [S] int32 (position inside the block) and the block sizes."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -639,9 +645,13 @@ def observed_blocks(model: POMDP):
     succ = np.broadcast_to(ns[..., None], a_ix.shape)
     live = (p[..., None] > 0) & (obs[a_ix, succ, o_ix] > 0)
     a_l, s_l, o_l, n_l = a_ix[live], s_ix[live], o_ix[live], succ[live]
-    init = np.nonzero(np.asarray(model.initial_belief) > 0)[0]
+    if seeds is None:
+        seeds = [np.nonzero(np.asarray(model.initial_belief) > 0)[0]]
     label = np.arange(s_n)
-    label[init] = init[0]
+    for seed in seeds:           # union the seeds (they may overlap) before the closure
+        seed = np.asarray(seed)
+        if len(seed):
+            label[np.isin(label, label[seed])] = label[seed].min()
     n_comp = None
     while True:
         # Group successors by (block of s, a, o); join each successor to its group's first.
@@ -734,15 +744,50 @@ def solve(model, *, timeout: float = 60.0, precision: float = 1e-3,
         return _solve(model, timeout, precision, progress, seed, trials, depth)
 
 
+def _blocks_pay(sizes, s_n: int) -> bool:
+    """Blocks are worth it only where the padded blocks are much smaller than the flat state
+    space (Hallway's blocks are 56 states + 4 goal singletons: no gain, and it loses the dense
+    path)."""
+    return len(sizes) > 1 and BLOCK_GAIN * int(np.max(sizes)) <= s_n and \
+        len(sizes) * int(np.max(sizes)) <= 2 * s_n
+
+
+def root_successors(model: POMDP):
+    """The successors of b0 in a flat POMDP: for every action a and observation o with
+    p(o | b0, a) > 0, (a, o, p(o | b0, a), tau(b0, a, o) [S]); and R(b0, a) [A]."""
+    ns = np.asarray(model.next_state)
+    p = np.asarray(model.next_prob, np.float64)
+    obs = np.asarray(model.observation, np.float64)
+    b0 = np.asarray(model.initial_belief, np.float64)
+    a_n, s_n, _ = p.shape
+    out = []
+    for a in range(a_n):
+        pred = np.bincount(ns[a].ravel(), weights=(b0[:, None] * p[a]).ravel(), minlength=s_n)
+        joint = pred[:, None] * obs[a]                                     # [S', O]
+        po = joint.sum(0)
+        for o in np.nonzero(po > 1e-12)[0]:
+            out.append((a, int(o), float(po[o]), joint[:, o] / po[o]))
+    return out, np.asarray(model.reward, np.float64) @ b0
+
+
 def _solve(model, timeout, precision, progress, seed, trials, depth) -> SolveResult:
     start = time.perf_counter()
-    flat_map = None
+    flat_map = root = None
     if isinstance(model, POMDP):
+        flat = model
         block, index, sizes = observed_blocks(model)
-        # Worth it only where the padded blocks are much smaller than the flat state space
-        # (Hallway's blocks are 56 states + 4 goal singletons: no gain, and it loses the dense path).
-        if len(sizes) > 1 and BLOCK_GAIN * int(np.max(sizes)) <= model.num_states and \
-                len(sizes) * int(np.max(sizes)) <= 2 * model.num_states:
+        if not _blocks_pay(sizes, model.num_states):
+            # b0 itself may span blocks that every later belief stays inside (TagAvoid.pomdp:
+            # the robot's start cell is unknown, and observed from the first step on). Then the
+            # first step is backed up on the flat b0 and the rest is solved as a MOMDP.
+            succ, r0 = root_successors(model)
+            b2, i2, z2 = observed_blocks(model, seeds=[np.nonzero(t > 0)[0] for *_, t in succ])
+            if _blocks_pay(z2, model.num_states):
+                block, index, sizes = b2, i2, z2
+                mix = sum(pr * t for _, _, pr, t in succ) / model.num_actions
+                root = (succ, r0)
+                model = model.replace(initial_belief=mix.astype(np.float32))
+        if _blocks_pay(sizes, model.num_states):
             flat_map = (block, index, model.num_states)
             model = blocks_to_momdp(model, block, index, sizes)
         else:
@@ -754,8 +799,20 @@ def _solve(model, timeout, precision, progress, seed, trials, depth) -> SolveRes
     single_x = x_n == 1
     initial_x = np.asarray(pm.initial_x)
     initial_y = np.asarray(pm.initial_y)
-    roots = np.nonzero(initial_x > 0)[0].astype(np.int32)
-    root_w = initial_x[roots].astype(np.float64)
+    if root is None:           # trials start at (x, initial_y[x]) for the x that b0 holds
+        roots = np.nonzero(initial_x > 0)[0].astype(np.int32)
+        root_w = initial_x[roots].astype(np.float64)
+        starts = (roots, initial_y[roots].astype(np.float32))
+    else:                      # ... or at the successors of the flat b0
+        succ, r0 = root
+        block, index = flat_map[0], flat_map[1]
+        s_act = np.asarray([a for a, *_ in succ], np.int32)
+        s_prob = np.asarray([pr for _, _, pr, _ in succ], np.float64)
+        s_x = np.asarray([block[np.argmax(t)] for *_, t in succ], np.int32)
+        s_b = np.zeros((len(succ), y_n), np.float32)
+        for i, (*_, t) in enumerate(succ):
+            s_b[i, index[t > 0]] = t[t > 0]
+        starts = (s_x, s_b)
 
     blind = np.asarray(blind_lower(pm))                                    # [A, X, Y]
     corner = np.asarray(fib_upper(pm)).max(0)                              # [X, Y]
@@ -775,12 +832,17 @@ def _solve(model, timeout, precision, progress, seed, trials, depth) -> SolveRes
     st = _build_state(pm, vec, pts, corner, n_cap, c_cap, m_cap, p_cap)
     key = jax.random.PRNGKey(seed)
     history = []
-    roots_j = jnp.asarray(roots)
+    starts_j = tuple(jnp.asarray(v) for v in starts)
+
+    def root_q(v):             # [R] values at the successors -> Q(b0, a) [A]
+        return r0 + pm.discount * np.bincount(s_act, weights=s_prob * v, minlength=a_n)
 
     def bounds_now():
-        lo, up = _root_bounds(pm, st, roots_j, single_x=single_x)
+        lo, up = _start_bounds(pm, st, *starts_j, single_x=single_x)
         lo, up = np.asarray(lo, np.float64), np.asarray(up, np.float64)
-        return lo, up, float(root_w @ lo), float(root_w @ up)
+        if root is None:
+            return lo, up, float(root_w @ lo), float(root_w @ up)
+        return lo, up, float(root_q(lo).max()), float(root_q(up).max())
 
     lo_r, up_r, lower, upper = bounds_now()
     pruned_at = pruned_pts = PRUNE_MIN
@@ -796,7 +858,7 @@ def _solve(model, timeout, precision, progress, seed, trials, depth) -> SolveRes
             break
         prune = int(st.ln) > PRUNE_GROWTH * pruned_at or int(st.pn) > PRUNE_GROWTH * pruned_pts
         shape_before = (st.lv.shape, st.pb.shape, st.lidx.shape, st.pidx.shape)
-        st = _ensure_room(pm, st, initial_y, per_round, single_x, prune=prune)
+        st = _ensure_room(pm, st, starts, per_round, single_x, prune=prune)
         if prune:
             pruned_at, pruned_pts = max(int(st.ln), PRUNE_MIN), max(int(st.pn), PRUNE_MIN)
         # A round cannot be interrupted: skip it if it would end past the timeout (estimated by
@@ -804,25 +866,33 @@ def _solve(model, timeout, precision, progress, seed, trials, depth) -> SolveRes
         grew = (st.lv.shape, st.pb.shape, st.lidx.shape, st.pidx.shape) != shape_before
         if round_times and now + (round_times[0] if grew else round_times[-1]) > timeout:
             break
-        gap_r = np.maximum(up_r - lo_r, 0.0)
-        root_p = np.zeros(x_n, np.float32)
-        root_p[roots] = root_w * np.maximum(gap_r, 1e-12)
-        root_p /= root_p.sum()
+        gap_r = np.maximum(up_r - lo_r, 1e-12)
+        if root is None:       # x0 in proportion to p(x) times the gap at x
+            start_p = root_w * gap_r
+        else:                  # the upper-bound greedy root action, sometimes a plausible other
+            q_lo, q_up = root_q(lo_r), root_q(up_r)
+            w = np.where(q_up >= q_lo.max(), EXPLORE, 0.0)
+            w[np.argmax(q_up)] = 1.0
+            start_p = w[s_act] * s_prob * gap_r
+        start_p = (start_p / start_p.sum()).astype(np.float32)
         eps = max(KAPPA * (upper - lower), 0.5 * precision)
         key, sub = jax.random.split(key)
         t_round = time.perf_counter()
-        st, _ = _round(pm, st, sub, jnp.asarray(root_p), jnp.asarray(eps, jnp.float32), tol,
+        st, _ = _round(pm, st, sub, jnp.asarray(start_p), *starts_j, jnp.asarray(eps, jnp.float32), tol,
                        trials=trials, depth=depth, single_x=single_x)
         lo_r, up_r, lower, upper = bounds_now()
         round_times.append(time.perf_counter() - t_round)
 
-    alphas = _export_alphas(st, flat_map, blind)
+    alphas = _export_alphas(st, flat_map, np.asarray(pm.reward), pm.discount)
+    if root is not None:
+        alphas = _with_root_vector(alphas, flat, succ, r0, flat_map)
+        lower = float(alphas.values[-1] @ np.asarray(flat.initial_belief, np.float64))
     return SolveResult(alphas=alphas, lower=lower, upper=upper,
                        time_s=time.perf_counter() - start, num_alpha=alphas.num_vectors,
                        history=history)
 
 
-def _ensure_room(pm: Prepared, st: Bounds, initial_y, per_round: int, single_x: bool,
+def _ensure_room(pm: Prepared, st: Bounds, starts, per_round: int, single_x: bool,
                  prune: bool = False) -> Bounds:
     """Prune and/or grow the buffers so that a round has room (recompiles only on growth).
 
@@ -842,7 +912,7 @@ def _ensure_room(pm: Prepared, st: Bounds, initial_y, per_round: int, single_x: 
     if (need_p or prune) and OWNER_POINTS:
         pts = _newest_points(pts, OWNER_POINTS)
     if need_l or overflow or prune:
-        vec = _prune_vectors(vec, pts, initial_y)
+        vec = _prune_vectors(vec, pts, starts)
     while len(vec[2]) + per_round > FILL_RATIO * n_cap:
         n_cap *= 2
     while len(pts[1]) + per_round > FILL_RATIO * m_cap:
@@ -851,18 +921,50 @@ def _ensure_room(pm: Prepared, st: Bounds, initial_y, per_round: int, single_x: 
     return _build_state(pm, vec, pts, corner, n_cap, c_cap, m_cap, p_cap)
 
 
-def _export_alphas(st: Bounds, flat_map, blind) -> AlphaVectors:
+def _export_alphas(st: Bounds, flat_map, reward, discount: float) -> AlphaVectors:
     vec, _ = _host_contents(st)
     lv, _, la, lo = vec
     if flat_map is None:
         return AlphaVectors(values=lv.astype(np.float32), action=la.astype(np.int32),
                             x=lo.astype(np.int32))
     block, index, s_n = flat_map
-    # Entries outside a vector's block get a value no higher than V* anywhere (the worst
-    # blind-policy value): the vectors stay valid lower bounds on every belief.
-    floor = float(np.min(np.max(blind, axis=0)[block, index]))
+    # Entries outside a vector's block get R_min / (1 - gamma), which the vector's conditional
+    # plan earns at least from any state: the vectors stay valid lower bounds on every belief.
+    # (A corner value such as min_s max_a blind(a, s) would not be: V* at a mixed belief can lie
+    # far below every corner's value.)
+    floor = float(np.min(reward)) / (1.0 - discount)
     full = np.full((len(la), s_n), floor, np.float32)
     for i in range(len(la)):
         states = np.nonzero(block == lo[i])[0]
         full[i, states] = lv[i, index[states]]
     return AlphaVectors(values=full, action=la.astype(np.int32), x=np.zeros(len(la), np.int32))
+
+
+def _with_root_vector(alphas: AlphaVectors, flat: POMDP, succ, r0, flat_map) -> AlphaVectors:
+    """Append the flat backup at b0 of the exported flat vectors (root-split problems): for the
+    action with the best lower Q, alpha(s) = R(s, a) + gamma sum_{s', o} T(s, a, s') O(a, s', o)
+    alpha_{a,o}(s'), alpha_{a,o} the best vector at tau(b0, a, o) (the constant R_min / (1 - gamma)
+    for an o that b0 cannot produce). A backup of valid lower-bound vectors is one, and its value
+    at b0 is the root-split lower bound."""
+    vals = alphas.values.astype(np.float64)                                 # [N, S]
+    ns = np.asarray(flat.next_state)
+    p = np.asarray(flat.next_prob, np.float64)
+    obs = np.asarray(flat.observation, np.float64)
+    a_n, s_n, _ = p.shape
+    o_n = obs.shape[-1]
+    floor = float(np.min(flat.reward)) / (1.0 - flat.discount)
+    best = {}
+    for (a, o, pr, t) in succ:
+        q = vals @ t
+        best.setdefault(a, []).append((o, pr, int(np.argmax(q)), float(q.max())))
+    q_low = np.array([r0[a] + flat.discount * sum(pr * v for _, pr, _, v in best.get(a, []))
+                      for a in range(a_n)])
+    a = int(np.argmax(q_low))
+    table = np.full((o_n, s_n), floor)                                     # alpha_{a,o} [O, S]
+    for o, _, i, _ in best[a]:
+        table[o] = vals[i]
+    nxt = np.einsum("sko,sko->sk", obs[a][ns[a]], table.T[ns[a]])           # [S, K]
+    root_vec = np.asarray(flat.reward, np.float64)[a] + flat.discount * np.sum(p[a] * nxt, -1)
+    return AlphaVectors(values=np.concatenate([alphas.values, root_vec[None].astype(np.float32)]),
+                        action=np.concatenate([alphas.action, [a]]).astype(np.int32),
+                        x=np.concatenate([alphas.x, [0]]).astype(np.int32))
