@@ -201,10 +201,12 @@ def blind_lower(pm: Prepared, max_iters: int = BOUND_MAX_ITERS) -> Array:
     Iterated up from min(R) / (1 - discount), so each iterate is a lower bound of the policy value.
     """
     init = jnp.full(pm.reward.shape, jnp.min(pm.reward) / (1.0 - pm.discount))
-    a_idx = jnp.arange(pm.reward.shape[0])[:, None, None, None]
+    a_n, x_n, y_n = pm.reward.shape
+    # One flat gather index (a, x', y') -> faster than a 3-index gather on CPU (RS 11x11: 1.4x).
+    idx = (jnp.arange(a_n)[:, None, None, None] * x_n + pm.next_x) * y_n + pm.next_y
 
     def step(q):
-        return pm.reward + pm.discount * jnp.sum(pm.next_prob * q[a_idx, pm.next_x, pm.next_y], -1)
+        return pm.reward + pm.discount * jnp.sum(pm.next_prob * q.reshape(-1)[idx], -1)
 
     return _iterate(step, init, _value_scale(pm), max_iters, pm.discount)
 
@@ -217,13 +219,14 @@ def fib_upper(pm: Prepared, max_iters: int = BOUND_MAX_ITERS) -> Array:
     When every (x', o) group of a row has a single slot the max moves inside and FIB equals QMDP,
     which is computed directly (RockSample: deterministic moves, K = 1).
     """
-    a_n = pm.reward.shape[0]
+    a_n, x_n, y_n = pm.reward.shape
     init = jnp.full(pm.reward.shape, jnp.max(pm.reward) / (1.0 - pm.discount))
     scale = _value_scale(pm)
+    idx = pm.next_x * y_n + pm.next_y                                         # [A, X, Y, K]
     if pm.singleton_groups:
         def step(q):
-            v = jnp.max(q, axis=0)                                            # [X, Y]
-            return pm.reward + pm.discount * jnp.sum(pm.next_prob * v[pm.next_x, pm.next_y], -1)
+            v = jnp.max(q, axis=0).reshape(-1)                                # [X * Y]
+            return pm.reward + pm.discount * jnp.sum(pm.next_prob * v[idx], -1)
         return _iterate(step, init, scale, max_iters, pm.discount)
 
     if not pm.dense:
@@ -231,7 +234,7 @@ def fib_upper(pm: Prepared, max_iters: int = BOUND_MAX_ITERS) -> Array:
         # (TagAvoid as blocks: 18 s -> under a second).
         def step_live(q):
             def per_next_action(a2, best):
-                qn = q[a2][pm.next_x, pm.next_y]                              # [A, X, Y, K]
+                qn = q[a2].reshape(-1)[idx]                                   # [A, X, Y, K]
                 return jnp.maximum(best, jnp.einsum("axykl,axyk->axyl", pm.prob_live, qn))
             best = jax.lax.fori_loop(0, a_n, per_next_action,
                                      jnp.full(pm.prob_live.shape[:3] + pm.prob_live.shape[-1:],
