@@ -17,6 +17,8 @@ position is never uncertain; Tag: likewise) are solved as the equivalent MOMDP f
 """
 from __future__ import annotations
 
+import os
+import sys
 import time
 from dataclasses import dataclass, field
 from functools import partial
@@ -63,8 +65,19 @@ PRUNE_MIN = 64
 # A backup evaluates the sawtooth upper bound at its SAW_ROWS most probable successors (x', o)
 # only, and the cheaper corner interpolation at the others (Hallway: 32 of 105 rows).
 SAW_ROWS = 32
-# Upper-bound points kept per owner when pruning (0: no limit).
+# Upper-bound points kept per owner when pruning (0: no limit): OWNER_POINTS, but no more than
+# OWNER_POINT_ENTRIES / Y (at least OWNER_POINTS_MIN), since a sawtooth row costs points x Y.
+# RockSample_7_8.pomdpx (Y = 256): 256 points a owner gave 10 rounds in 60 s and 20.36-20.82;
+# 64 gave 15 rounds and 21.04.
 OWNER_POINTS = 256
+OWNER_POINT_ENTRIES = 1 << 14
+OWNER_POINTS_MIN = 32
+
+
+def _owner_points(y_n: int) -> int:
+    if not OWNER_POINTS:
+        return 0
+    return int(min(OWNER_POINTS, max(OWNER_POINTS_MIN, OWNER_POINT_ENTRIES // max(y_n, 1))))
 # A flat POMDP is solved as the MOMDP of its observed blocks when the largest block is at least
 # this many times smaller than the state space.
 BLOCK_GAIN = 4
@@ -540,18 +553,19 @@ def _host_contents(st: Bounds):
     return vec, pts
 
 
-def _prune_vectors(vec, pts, starts):
+def _prune_vectors(vec, pts, starts, initial_y: np.ndarray):
     """Keep, per owner, the vectors that are best at some witness belief: the beliefs the vectors
-    were created at, the owner's upper-bound points and the trial start nodes it owns
-    (starts = (x [R], belief [R, Y])). Any subset of valid lower-bound vectors is still a valid
-    lower bound; each owner keeps at least one vector."""
+    were created at, the owner's upper-bound points, the trial start nodes it owns
+    (starts = (x [R], belief [R, Y])) and its initial belief initial_y[x] (for RockSample the
+    rock prior at every robot cell: where trials pass before any check). Any subset of valid
+    lower-bound vectors is still a valid lower bound; each owner keeps at least one vector."""
     lv, lb, la, lo = vec
     pb, _, po = pts
     sx, sb = starts
     keep = np.zeros(len(la), bool)
     for x in np.unique(lo):
         ids = np.nonzero(lo == x)[0]
-        wit = np.concatenate([lb[ids], pb[po == x], sb[sx == x]], 0)
+        wit = np.concatenate([lb[ids], pb[po == x], sb[sx == x], initial_y[x][None]], 0)
         best = np.argmax(wit @ lv[ids].T, axis=1)
         keep[ids[np.unique(best)]] = True
     return tuple(arr[keep] for arr in vec)
@@ -846,7 +860,7 @@ def _solve(model, timeout, precision, progress, seed, trials, depth) -> SolveRes
 
     lo_r, up_r, lower, upper = bounds_now()
     pruned_at = pruned_pts = PRUNE_MIN
-    round_times = []
+    round_times, compile_times, compiled = [], [], {}
     while True:
         now = time.perf_counter() - start
         rec = dict(time_s=now, lower=lower, upper=upper, num_alpha=int(st.ln),
@@ -858,13 +872,14 @@ def _solve(model, timeout, precision, progress, seed, trials, depth) -> SolveRes
             break
         prune = int(st.ln) > PRUNE_GROWTH * pruned_at or int(st.pn) > PRUNE_GROWTH * pruned_pts
         shape_before = (st.lv.shape, st.pb.shape, st.lidx.shape, st.pidx.shape)
-        st = _ensure_room(pm, st, starts, per_round, single_x, prune=prune)
+        st = _ensure_room(pm, st, starts, initial_y, per_round, single_x, prune=prune)
         if prune:
             pruned_at, pruned_pts = max(int(st.ln), PRUNE_MIN), max(int(st.pn), PRUNE_MIN)
         # A round cannot be interrupted: skip it if it would end past the timeout (estimated by
-        # the last round, or by the first, compiling, round when the buffers grew).
-        grew = (st.lv.shape, st.pb.shape, st.lidx.shape, st.pidx.shape) != shape_before
-        if round_times and now + (round_times[0] if grew else round_times[-1]) > timeout:
+        # the last round's run time, plus the last compilation when the buffers grew).
+        shapes = (st.lv.shape, st.pb.shape, st.lidx.shape, st.pidx.shape)
+        if round_times and now + round_times[-1] + \
+                (compile_times[-1] if shapes not in compiled else 0.0) > timeout:
             break
         gap_r = np.maximum(up_r - lo_r, 1e-12)
         if root is None:       # x0 in proportion to p(x) times the gap at x
@@ -877,12 +892,20 @@ def _solve(model, timeout, precision, progress, seed, trials, depth) -> SolveRes
         start_p = (start_p / start_p.sum()).astype(np.float32)
         eps = max(KAPPA * (upper - lower), 0.5 * precision)
         key, sub = jax.random.split(key)
+        args = (pm, st, sub, jnp.asarray(start_p), *starts_j, jnp.asarray(eps, jnp.float32), tol)
+        if shapes not in compiled:     # compiled ahead of time, so that its time is known apart
+            t_compile = time.perf_counter()
+            compiled[shapes] = _round.lower(*args, trials=trials, depth=depth,
+                                            single_x=single_x).compile()
+            compile_times.append(time.perf_counter() - t_compile)
         t_round = time.perf_counter()
-        st, _ = _round(pm, st, sub, jnp.asarray(start_p), *starts_j, jnp.asarray(eps, jnp.float32), tol,
-                       trials=trials, depth=depth, single_x=single_x)
+        st, _ = compiled[shapes](*args)
         lo_r, up_r, lower, upper = bounds_now()
         round_times.append(time.perf_counter() - t_round)
 
+    if os.environ.get("AVR_SOLVER_DEBUG"):
+        print(f"solver: compile {[round(t, 2) for t in compile_times]} s, rounds "
+              f"{[round(t, 2) for t in round_times]} s", file=sys.stderr)
     alphas = _export_alphas(st, flat_map, np.asarray(pm.reward), pm.discount)
     if root is not None:
         alphas = _with_root_vector(alphas, flat, succ, r0, flat_map)
@@ -892,7 +915,7 @@ def _solve(model, timeout, precision, progress, seed, trials, depth) -> SolveRes
                        history=history)
 
 
-def _ensure_room(pm: Prepared, st: Bounds, starts, per_round: int, single_x: bool,
+def _ensure_room(pm: Prepared, st: Bounds, starts, initial_y, per_round: int, single_x: bool,
                  prune: bool = False) -> Bounds:
     """Prune and/or grow the buffers so that a round has room (recompiles only on growth).
 
@@ -910,9 +933,9 @@ def _ensure_room(pm: Prepared, st: Bounds, starts, per_round: int, single_x: boo
     if need_p:   # O(points^2): only to avoid growing the buffer (and recompiling)
         pts = _prune_points(pts, corner)
     if (need_p or prune) and OWNER_POINTS:
-        pts = _newest_points(pts, OWNER_POINTS)
+        pts = _newest_points(pts, _owner_points(corner.shape[1]))
     if need_l or overflow or prune:
-        vec = _prune_vectors(vec, pts, starts)
+        vec = _prune_vectors(vec, pts, starts, initial_y)
     while len(vec[2]) + per_round > FILL_RATIO * n_cap:
         n_cap *= 2
     while len(pts[1]) + per_round > FILL_RATIO * m_cap:
