@@ -58,8 +58,9 @@ MAX_POINTS = 1 << 16
 # Rows per step of the chunked loops over stored vectors / points (capacities are multiples).
 CHUNK = 32
 FILL_RATIO = 0.75
-# Vectors are also pruned whenever their number has grown PRUNE_GROWTH-fold since the last
-# pruning (and exceeds PRUNE_MIN): a backup's cost is linear in the number of stored vectors.
+# Upper-bound points are capped (OWNER_POINTS per owner) whenever the number of vectors or
+# points has grown PRUNE_GROWTH-fold since the last time (and exceeds PRUNE_MIN): a backup's
+# cost is linear in the number of stored points. Vectors are pruned only when their buffer fills.
 PRUNE_GROWTH = 1.5
 PRUNE_MIN = 64
 # A backup evaluates the sawtooth upper bound at its SAW_ROWS most probable successors (x', o)
@@ -934,7 +935,10 @@ def _ensure_room(pm: Prepared, st: Bounds, starts, initial_y, per_round: int, si
         pts = _prune_points(pts, corner)
     if (need_p or prune) and OWNER_POINTS:
         pts = _newest_points(pts, _owner_points(corner.shape[1]))
-    if need_l or overflow or prune:
+    if need_l or overflow:
+        # Vectors are pruned only when their buffer is full: the greedy policy needs vectors at
+        # beliefs that are no witness (pruning every 1.5x growth made TagAvoid.pomdp's policy
+        # simulate to -15 against a lower bound of -6; without it, -5.9 against -5.8).
         vec = _prune_vectors(vec, pts, starts, initial_y)
     while len(vec[2]) + per_round > FILL_RATIO * n_cap:
         n_cap *= 2
