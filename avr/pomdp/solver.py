@@ -872,7 +872,6 @@ def _solve(model, timeout, precision, progress, seed, trials, depth) -> SolveRes
         if upper - lower <= precision or now >= timeout:
             break
         prune = int(st.ln) > PRUNE_GROWTH * pruned_at or int(st.pn) > PRUNE_GROWTH * pruned_pts
-        shape_before = (st.lv.shape, st.pb.shape, st.lidx.shape, st.pidx.shape)
         st = _ensure_room(pm, st, starts, initial_y, per_round, single_x, prune=prune)
         if prune:
             pruned_at, pruned_pts = max(int(st.ln), PRUNE_MIN), max(int(st.pn), PRUNE_MIN)
@@ -909,7 +908,7 @@ def _solve(model, timeout, precision, progress, seed, trials, depth) -> SolveRes
               f"{[round(t, 2) for t in round_times]} s", file=sys.stderr)
     alphas = _export_alphas(st, flat_map, np.asarray(pm.reward), pm.discount)
     if root is not None:
-        alphas = _with_root_vector(alphas, flat, succ, r0, flat_map)
+        alphas = _with_root_vector(alphas, flat, succ, r0)
         lower = float(alphas.values[-1] @ np.asarray(flat.initial_belief, np.float64))
     return SolveResult(alphas=alphas, lower=lower, upper=upper,
                        time_s=time.perf_counter() - start, num_alpha=alphas.num_vectors,
@@ -920,7 +919,8 @@ def _ensure_room(pm: Prepared, st: Bounds, starts, initial_y, per_round: int, si
                  prune: bool = False) -> Bounds:
     """Prune and/or grow the buffers so that a round has room (recompiles only on growth).
 
-    prune: prune vectors and points now even if there is room (keeps the per-backup cost down).
+    prune: cap the points per owner now even if there is room (keeps the per-backup cost
+    down); vectors are pruned only when their buffer is full or an insertion overflowed.
     Per-owner index tables are as long as the total buffers, so only the totals ever grow."""
     n_cap, m_cap = st.lv.shape[0], st.pb.shape[0]
     ln, pn = int(st.ln), int(st.pn)
@@ -967,7 +967,7 @@ def _export_alphas(st: Bounds, flat_map, reward, discount: float) -> AlphaVector
     return AlphaVectors(values=full, action=la.astype(np.int32), x=np.zeros(len(la), np.int32))
 
 
-def _with_root_vector(alphas: AlphaVectors, flat: POMDP, succ, r0, flat_map) -> AlphaVectors:
+def _with_root_vector(alphas: AlphaVectors, flat: POMDP, succ, r0) -> AlphaVectors:
     """Append the flat backup at b0 of the exported flat vectors (root-split problems): for the
     action with the best lower Q, alpha(s) = R(s, a) + gamma sum_{s', o} T(s, a, s') O(a, s', o)
     alpha_{a,o}(s'), alpha_{a,o} the best vector at tau(b0, a, o) (the constant R_min / (1 - gamma)
