@@ -55,9 +55,20 @@ class Prepared:
     live_x: Array       # [X, A, L] int32  x' of the l-th live successor (x', o) of (x, a)
     live_j: Array       # [X, A, L] int32  its position j in succ[x]
     prob_live: Array    # [A, X, Y, K, L] f32  prob_obs of slot k towards live successor l
+    # Backup rows grouped by owner ("tiers", see `_owner_tiers`): per tier size G, the owners
+    # (positions in succ[x] + [x]) and their row indices into the A * L rows + node + pad row.
+    tier_owner: tuple   # of [X, n] int32
+    tier_rows: tuple    # of [X, n, G] int32
+    # Actions that leave y unchanged and move x independently of y ("static-y": every action of
+    # both papers' tasks, RockSample's moves and checks) skip the scatter / gather over slots:
+    # their successor rows are b * pl_rows and their expectations read whole rows of values.
+    rows_x: Array       # [S, X, K] int32  x' of slot k (static actions)
+    rows_p: Array       # [S, X, K, Y] f32  next_prob, slot-major
+    pl_rows: Array      # [S, X, L, Y] f32  sum_k prob_live: p(x'_l, o_l | x, y, a)
+    static_a: tuple = struct.field(pytree_node=False)   # the S static-y actions
+    other_a: tuple = struct.field(pytree_node=False)    # the others, N = A - S
     discount: float = struct.field(pytree_node=False)
     num_groups: int = struct.field(pytree_node=False)      # G: most distinct x' in one row
-    single_succ: bool = struct.field(pytree_node=False)  # every (x, a) leads to one x' only
     singleton_groups: bool = struct.field(pytree_node=False)  # every live group has one slot
     dense: bool = struct.field(pytree_node=False)  # flat and small: backups use dense matmuls
 
@@ -116,8 +127,14 @@ def prepare(model) -> Prepared:
     else:
         dense_t = dense_o = np.zeros((1, 1, 1), np.float32)
     live_x, live_j, prob_live = _live_successors(prob_obs, branch, succ, dense)
-    # Every live successor pair of an (x, a) has the same x' (deterministic x-moves).
-    single_succ = (not dense) and _one_successor(live_x, prob_live)
+    static_a, rows_x = _static_actions(nx, ny, p)
+    other_a = tuple(a for a in range(a_n) if a not in static_a)
+    sa = list(static_a)
+    rows_p = np.ascontiguousarray(p[sa].transpose(0, 1, 3, 2))             # [S, X, K, Y]
+    pl_rows = (np.zeros((len(sa), 1, 1, 1), np.float32) if dense else      # [S, X, L, Y]
+               np.ascontiguousarray(prob_live[sa].sum(3).transpose(0, 1, 3, 2)))
+    tier_owner, tier_rows = _owner_tiers(live_j, (prob_live > 0).any(axis=(2, 3)).transpose(1, 0, 2),
+                                         succ) if not dense else ((), ())
     return Prepared(
         next_x=jnp.asarray(nx, jnp.int32), next_y=jnp.asarray(ny, jnp.int32),
         next_prob=jnp.asarray(p), prob_obs=jnp.asarray(prob_obs, jnp.float32),
@@ -128,14 +145,73 @@ def prepare(model) -> Prepared:
         dense_o=jnp.asarray(dense_o), live_x=jnp.asarray(live_x), live_j=jnp.asarray(live_j),
         prob_live=jnp.asarray(prob_live), discount=float(m.discount),
         num_groups=num_groups, singleton_groups=singleton, dense=dense,
-        single_succ=single_succ)
+        tier_owner=tuple(jnp.asarray(t) for t in tier_owner),
+        tier_rows=tuple(jnp.asarray(t) for t in tier_rows), rows_x=jnp.asarray(rows_x),
+        rows_p=jnp.asarray(rows_p), pl_rows=jnp.asarray(pl_rows), static_a=static_a,
+        other_a=other_a)
 
 
-def _one_successor(live_x: np.ndarray, prob_live: np.ndarray) -> bool:
-    """True if, for every (x, a), all live pairs l (some positive prob_live) share one x'."""
-    ok = (prob_live > 0).any(axis=(2, 3)).transpose(1, 0, 2)                 # [X, A, L]
-    first = live_x[..., :1]                                                  # live pairs come first
-    return bool(np.all(~ok | (live_x == first)))
+def _static_actions(nx: np.ndarray, ny: np.ndarray, p: np.ndarray):
+    """Actions whose live slots keep y (y' = y) and whose slot k has one x' for all y.
+    nx, ny, p [A, X, Y, K] -> (static actions, x' per slot [S, X, K])."""
+    a_n, x_n, y_n, k_n = p.shape
+    live = p > 0
+    keeps_y = np.all(~live | (ny == np.arange(y_n)[None, None, :, None]), axis=(1, 2, 3))
+    first = np.argmax(live, axis=2)                                          # [A, X, K]
+    x0 = np.take_along_axis(nx, first[:, :, None, :], 2)[:, :, 0]            # [A, X, K]
+    x0 = np.where(live.any(2), x0, np.arange(x_n)[None, :, None])
+    same_x = np.all(~live | (nx == x0[:, :, None, :]), axis=(1, 2, 3))
+    static = tuple(int(a) for a in np.nonzero(keeps_y & same_x)[0])
+    return static, x0[list(static)].astype(np.int32)
+
+
+def merge_actions(pm: "Prepared", static_part, other_part):
+    """Reassemble per-action results [S, ...] and [N, ...] in action order -> [A, ...]."""
+    if not pm.other_a:
+        return static_part
+    if not pm.static_a:
+        return other_part
+    order = np.argsort(np.asarray(pm.static_a + pm.other_a))
+    return jnp.concatenate([static_part, other_part], axis=0)[order]
+
+
+def _owner_tiers(live_j: np.ndarray, ok: np.ndarray, succ: np.ndarray):
+    """Group the rows of a backup at x by their owner, for the bound products.
+
+    A backup at x scores its A * L successor rows (row a * L + l, owned by succ[x, live_j]) plus
+    the node's own row (index A * L, owned by x: its position in succ[x] + [x]) against the
+    vectors / points of each row's owner. Scoring each owner's rows in one product reads every
+    owner's vectors once (RockSample: 12 of the 16 actions stay at x, so one owner holds 23 of
+    the 33 rows). Owners of x are ranked by their row count; tier t holds the t-th largest group
+    of every x, padded to the largest such group (G_t) with the pad row A * L + 1. Tiers of one
+    size are stacked. live_j, ok [X, A, L], succ [X, J] -> (owners [X, n], rows [X, n, G]) per
+    distinct G.
+    """
+    x_n, a_n, l_n = live_j.shape
+    j_n = succ.shape[1]
+    node, pad = a_n * l_n, a_n * l_n + 1
+    groups = []                                   # per x: [(owner, [rows])] by size, desc
+    for x in range(x_n):
+        here = np.nonzero(succ[x] == x)[0]
+        rows_of = {int(here[0]) if len(here) else j_n: [node]}
+        for r in np.nonzero(ok[x].reshape(-1))[0]:
+            rows_of.setdefault(int(live_j[x].reshape(-1)[r]), []).append(int(r))
+        groups.append(sorted(rows_of.items(), key=lambda kv: (-len(kv[1]), kv[0])))
+    n_tiers = max(len(g) for g in groups)
+    sizes = [max(len(g[t][1]) if t < len(g) else 0 for g in groups) for t in range(n_tiers)]
+    owners, rows = [], []
+    for g_size in sorted(set(sizes), reverse=True):
+        ts = [t for t in range(n_tiers) if sizes[t] == g_size]
+        own = np.full((x_n, len(ts)), j_n, np.int32)         # unused tiers: owner x, pad rows
+        idx = np.full((x_n, len(ts), g_size), pad, np.int32)
+        for x, g in enumerate(groups):
+            for i, t in enumerate(ts):
+                if t < len(g):
+                    own[x, i] = g[t][0]
+                    idx[x, i, :len(g[t][1])] = g[t][1]
+        owners.append(own)
+        rows.append(idx)
+    return owners, rows
 
 
 def _live_successors(prob_obs: np.ndarray, branch: np.ndarray, succ: np.ndarray, dense: bool):
@@ -173,22 +249,46 @@ def _value_scale(pm: Prepared) -> Array:
 
 
 def _expect_next(pm: Prepared, value: Array) -> Array:
-    """sum_k p(x', y' | x, y, a) value[a, x', y'] for a value per action. [A, X, Y] -> [A, X, Y]."""
-    a_idx = jnp.arange(value.shape[0])[:, None, None, None]
-    return jnp.sum(pm.next_prob * value[a_idx, pm.next_x, pm.next_y], axis=-1)
+    """sum_k p(x', y' | x, y, a) value[., x', y'] -> [A, X, Y], for a value per action
+    [A, X, Y] or one value [X, Y] for all. Static-y actions read rows value[x'] (no gather
+    over y: RockSample_11_11's bounds 5x faster); the others gather (a, x', y') entries."""
+    a_n, x_n, y_n = pm.reward.shape
+    per_action = value.ndim == 3
+    parts = []
+    if pm.static_a:
+        sa = np.asarray(pm.static_a)
+        rows = value[sa[:, None, None], pm.rows_x] if per_action else value[pm.rows_x]  # [S,X,K,Y]
+        parts.append(jnp.sum(pm.rows_p * rows, axis=2))                      # [S, X, Y]
+    if pm.other_a:
+        oa = np.asarray(pm.other_a)
+        nx, ny = pm.next_x[oa], pm.next_y[oa]                                # [N, X, Y, K]
+        if per_action:    # one flat gather index: faster than a 3-index gather on CPU
+            idx = (jnp.asarray(oa)[:, None, None, None] * x_n + nx) * y_n + ny
+        else:
+            idx = nx * y_n + ny
+        parts.append(jnp.sum(pm.next_prob[oa] * value.reshape(-1)[idx], axis=-1))
+    return merge_actions(pm, *parts) if len(parts) == 2 else parts[0]
 
 
-def _iterate(step, init, scale, max_iters, discount):
+def max_over_actions(q: Array) -> Array:
+    """max_a q[a] for q [A, ...] as A - 1 elementwise maxima: XLA's CPU reduction over a leading
+    axis is ~15x slower (RockSample_11_11, [16, 122, 2048]: 27 ms against 1.9 ms)."""
+    return jax.lax.fori_loop(1, q.shape[0], lambda a, m: jnp.maximum(m, q[a]), q[0])
+
+
+def _iterate(step, init, scale, max_iters, discount, every: int = 8):
     # A contraction's distance to its fixed point is at most delta / (1 - discount): stop when
-    # that is below BOUND_ITER_RTOL * scale.
+    # that is below BOUND_ITER_RTOL * scale. delta is measured on every `every`-th step only
+    # (the full reduction costs about as much as a RockSample_11_11 step).
     def cond(c):
         i, _, delta = c
         return (i < max_iters) & (delta > BOUND_ITER_RTOL * scale * (1.0 - discount))
 
     def body(c):
         i, q, _ = c
+        q = jax.lax.fori_loop(0, every - 1, lambda _, v: step(v), q)
         q2 = step(q)
-        return i + 1, q2, jnp.max(jnp.abs(q2 - q))
+        return i + every, q2, jnp.max(jnp.abs(q2 - q))
 
     _, q, _ = jax.lax.while_loop(cond, body, (0, init, jnp.asarray(jnp.inf, init.dtype)))
     return q
@@ -201,12 +301,9 @@ def blind_lower(pm: Prepared, max_iters: int = BOUND_MAX_ITERS) -> Array:
     Iterated up from min(R) / (1 - discount), so each iterate is a lower bound of the policy value.
     """
     init = jnp.full(pm.reward.shape, jnp.min(pm.reward) / (1.0 - pm.discount))
-    a_n, x_n, y_n = pm.reward.shape
-    # One flat gather index (a, x', y') -> faster than a 3-index gather on CPU (RS 11x11: 1.4x).
-    idx = (jnp.arange(a_n)[:, None, None, None] * x_n + pm.next_x) * y_n + pm.next_y
 
     def step(q):
-        return pm.reward + pm.discount * jnp.sum(pm.next_prob * q.reshape(-1)[idx], -1)
+        return pm.reward + pm.discount * _expect_next(pm, q)
 
     return _iterate(step, init, _value_scale(pm), max_iters, pm.discount)
 
@@ -225,8 +322,7 @@ def fib_upper(pm: Prepared, max_iters: int = BOUND_MAX_ITERS) -> Array:
     idx = pm.next_x * y_n + pm.next_y                                         # [A, X, Y, K]
     if pm.singleton_groups:
         def step(q):
-            v = jnp.max(q, axis=0).reshape(-1)                                # [X * Y]
-            return pm.reward + pm.discount * jnp.sum(pm.next_prob * v[idx], -1)
+            return pm.reward + pm.discount * _expect_next(pm, max_over_actions(q))
         return _iterate(step, init, scale, max_iters, pm.discount)
 
     if not pm.dense:

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from avr.pomdp.bounds import Prepared, blind_lower, fib_upper, prepare
+from avr.pomdp.bounds import Prepared, blind_lower, fib_upper, merge_actions, prepare
 from avr.pomdp.model import AlphaVectors, MOMDP, POMDP, ModelError, as_momdp
 
 Array = jax.Array
@@ -66,6 +66,9 @@ PRUNE_MIN = 64
 # A backup evaluates the sawtooth upper bound at its SAW_ROWS most probable successors (x', o)
 # only, and the cheaper corner interpolation at the others (Hallway: 32 of 105 rows).
 SAW_ROWS = 32
+# ... unless the rows grouped by owner (`bounds._owner_tiers`) number at most TIER_SAW_ROWS:
+# then the sawtooth runs at every row, reading each owner's points once (RockSample: 24 + 5).
+TIER_SAW_ROWS = 64
 # Upper-bound points kept per owner when pruning (0: no limit): OWNER_POINTS, but no more than
 # OWNER_POINT_ENTRIES / Y (at least OWNER_POINTS_MIN), since a sawtooth row costs points x Y.
 # RockSample_7_8.pomdpx (Y = 256): 256 points a owner gave 10 rounds in 60 s and 20.36-20.82;
@@ -182,28 +185,69 @@ def _lower_best(st: Bounds, owners: Array, rows: Array, row_owner: Array, single
     return jax.lax.fori_loop(0, n_chunks, body, init)
 
 
-def _lower_by_action(st: Bounds, owners: Array, rows: Array):
-    """`_lower_best` when all rows of action a have one owner: owners [A], rows [A, L, Y] ->
-    value [A, L], index [A, L]. Costs A * L * (vectors of the owner) * Y, however many distinct
-    successors x has (the AOR planner: every viewpoint is a successor)."""
+def _lower_tiers(st: Bounds, owners: Array, rows: Array, tiers):
+    """`_lower_best` with the rows grouped by owner (`bounds._owner_tiers`): each chunk of an
+    owner's vectors is read once and scored against that owner's rows only, not all rows.
+
+    owners [J'] (x values), rows [R', Y] (the last row is the zero pad row), tiers: per tier
+    size G, (owner positions [n], row indices [n, G]) -> value [R'], index [R'] into st.lv."""
     idx, cnt = _owner_rows(st.lidx, st.lcnt, owners, st.ln, False)
     n_chunks = (jnp.max(cnt) + CHUNK - 1) // CHUNK
-    a_n, l_n, _ = rows.shape
+    parts = [(rows[r_ix], o_ix, cnt[o_ix]) for o_ix, r_ix in tiers]            # [n, G, Y], [n], [n]
 
     def body(i, carry):
-        best, arg = carry
         start = i * CHUNK
         pos = jnp.arange(CHUNK) + start
-        ids = _chunk_ids(idx, start, CHUNK)                                    # [A, CH]
-        s = jnp.einsum("aly,acy->alc", rows, st.lv[ids])                       # [A, L, CH]
-        s = jnp.where((pos[None] < cnt[:, None])[:, None, :], s, -jnp.inf)
-        k = jnp.argmax(s, axis=-1)                                             # [A, L]
-        m = jnp.take_along_axis(s, k[..., None], -1)[..., 0]
-        upd = m > best
-        return jnp.where(upd, m, best), jnp.where(upd, jnp.take_along_axis(ids, k, -1), arg)
+        ids_j = _chunk_ids(idx, start, CHUNK)                                  # [J', CH]
+        out = []
+        for (tr, o_ix, c_ix), (best, arg) in zip(parts, carry):
+            ids = ids_j[o_ix]                                                  # [n, CH]
+            s = jnp.einsum("ngy,ncy->ngc", tr, st.lv[ids])                     # [n, G, CH]
+            s = jnp.where((pos[None] < c_ix[:, None])[:, None, :], s, -jnp.inf)
+            k = jnp.argmax(s, axis=-1)                                         # [n, G]
+            m = jnp.take_along_axis(s, k[..., None], -1)[..., 0]
+            upd = m > best
+            out.append((jnp.where(upd, m, best), jnp.where(upd, jnp.take_along_axis(ids, k, -1), arg)))
+        return out
 
-    init = (jnp.full((a_n, l_n), -jnp.inf, rows.dtype), jnp.zeros((a_n, l_n), jnp.int32))
-    return jax.lax.fori_loop(0, n_chunks, body, init)
+    init = [(jnp.full(r_ix.shape, -jnp.inf, rows.dtype), jnp.zeros(r_ix.shape, jnp.int32))
+            for _, r_ix in tiers]
+    res = jax.lax.fori_loop(0, n_chunks, body, init)
+    r_all = jnp.concatenate([r_ix.reshape(-1) for _, r_ix in tiers])
+    val = jnp.full(rows.shape[:1], -jnp.inf, rows.dtype).at[r_all].set(
+        jnp.concatenate([b.reshape(-1) for b, _ in res]))
+    arg = jnp.zeros(rows.shape[:1], jnp.int32).at[r_all].set(
+        jnp.concatenate([a.reshape(-1) for _, a in res]))
+    return val, arg
+
+
+def _upper_saw_tiers(st: Bounds, owners: Array, rows: Array, tiers):
+    """`_upper_saw` with the rows grouped by owner: owners [J'], rows [R', Y] -> [R']."""
+    idx, cnt = _owner_rows(st.pidx, st.pcnt, owners, st.pn, False)
+    ch = _point_chunk(rows.shape[-1])
+    n_chunks = (jnp.max(cnt) + ch - 1) // ch
+    parts = [(rows[r_ix], o_ix, cnt[o_ix]) for o_ix, r_ix in tiers]
+
+    def body(i, carry):
+        start = i * ch
+        pos = jnp.arange(ch) + start
+        ids_j = _chunk_ids(idx, start, ch)                                     # [J', CH]
+        out = []
+        for (tr, o_ix, c_ix), low in zip(parts, carry):
+            ids = ids_j[o_ix]                                                  # [n, CH]
+            ratio = jnp.min(tr[:, :, None, :] * st.pq[ids][:, None] + st.pz[ids][:, None],
+                            axis=-1)                                           # [n, G, CH]
+            gain = (st.pv[ids] - st.pc[ids])[:, None, :]                       # [n, 1, CH]
+            ok = (pos[None] < c_ix[:, None])[:, None, :]
+            term = jnp.where(ok & jnp.isfinite(ratio), ratio * gain, 0.0)
+            out.append(jnp.minimum(low, jnp.min(term, axis=-1)))
+        return out
+
+    init = [jnp.zeros(r_ix.shape, rows.dtype) for _, r_ix in tiers]
+    low = jax.lax.fori_loop(0, n_chunks, body, init)
+    r_all = jnp.concatenate([r_ix.reshape(-1) for _, r_ix in tiers])
+    return jnp.zeros(rows.shape[:1], rows.dtype).at[r_all].set(
+        jnp.concatenate([v.reshape(-1) for v in low]))
 
 
 def _upper_saw(st: Bounds, owners: Array, rows: Array, row_owner: Array, single_x: bool):
@@ -251,18 +295,24 @@ def _backup_point(pm: Prepared, st: Bounds, x: Array, belief: Array, single_x: b
     a_n, _, y_n, k_n, o_n, _ = pm.shape
     l_n = pm.live_n
     gamma = pm.discount
-    a_ix = jnp.arange(a_n)[:, None, None, None]
     l_ix = jnp.arange(l_n)[None, None, None, :]
     if pm.dense:   # X = 1, L = O: tau[a, o, y'] = sum_y b(y) T[a, y, y'] O[a, y', o]
         pred = jnp.einsum("y,ayz->az", belief, pm.dense_t)                  # [A, Y']
         tau = (pred[:, :, None] * pm.dense_o).transpose(0, 2, 1)             # [A, L, Y']
-    else:
-        pl = pm.prob_live[:, x]                                             # [A, Y, K, L]
-        ny = pm.next_y[:, x]                                                # [A, Y, K]
-        w = belief[None, :, None, None] * pl                                # [A, Y, K, L]
-        flat = (a_ix * l_n + l_ix) * y_n + ny[..., None]
-        tau = jnp.zeros(a_n * l_n * y_n, belief.dtype).at[flat.reshape(-1)].add(w.reshape(-1))
-        tau = tau.reshape(a_n, l_n, y_n)
+    else:          # static-y actions: elementwise; the others: a scatter over their slots
+        parts = []
+        if pm.static_a:
+            parts.append(belief[None, None, :] * pm.pl_rows[:, x])            # [S, L, Y]
+        if pm.other_a:
+            oa = np.asarray(pm.other_a)
+            n_a = len(oa)
+            pl = pm.prob_live[oa, x]                                        # [N, Y, K, L]
+            ny = pm.next_y[oa, x]                                           # [N, Y, K]
+            w = belief[None, :, None, None] * pl                            # [N, Y, K, L]
+            flat = (jnp.arange(n_a)[:, None, None, None] * l_n + l_ix) * y_n + ny[..., None]
+            t_n = jnp.zeros(n_a * l_n * y_n, belief.dtype).at[flat.reshape(-1)].add(w.reshape(-1))
+            parts.append(t_n.reshape(n_a, l_n, y_n))
+        tau = merge_actions(pm, *parts) if len(parts) == 2 else parts[0]   # [A, L, Y]
     psucc = tau.sum(-1)                                                     # [A, L]
     live = psucc > 0
     r_n = a_n * l_n
@@ -276,11 +326,16 @@ def _backup_point(pm: Prepared, st: Bounds, x: Array, belief: Array, single_x: b
         row_own = jnp.concatenate([pm.live_j[x].reshape(-1),
                                    jnp.asarray([pm.succ.shape[1]], jnp.int32)])   # [R+1]
 
+    tiered = not single_x and len(pm.tier_rows) > 0
+    if tiered:
+        tiers = [(o[x], r[x]) for o, r in zip(pm.tier_owner, pm.tier_rows)]
+        rows_pad = jnp.concatenate([rows_all, jnp.zeros((1, y_n), rows.dtype)], axis=0)  # [R+2, Y]
+        t_rows = sum(int(r.shape[-1]) * int(r.shape[-2]) for _, r in tiers)
+
     # Lower bound: best vector of owner x'_l for each successor.
-    if pm.single_succ and not single_x:
-        # Each action leads to one x': score its L rows against that owner's vectors only.
-        lo_val, lo_idx = _lower_by_action(st, pm.live_x[x, :, 0], tau)       # [A, L]
-        lb_here = _lower_best(st, x[None], belief[None], jnp.zeros(1, jnp.int32), False)[0][0]
+    if tiered:
+        lo_all, idx_all = _lower_tiers(st, own_all, rows_pad, tiers)
+        lo_val, lb_here, lo_idx = lo_all[:r_n], lo_all[r_n], idx_all[:r_n]
     else:
         lo_all, idx_all = _lower_best(st, own_all, rows_all, row_own, single_x)
         lo_val, lb_here = lo_all[:r_n], lo_all[r_n]
@@ -293,8 +348,16 @@ def _backup_point(pm: Prepared, st: Bounds, x: Array, belief: Array, single_x: b
         back = jnp.einsum("azo,aoz->az", pm.dense_o, chosen)                # [A, Y']
         g = reward + gamma * jnp.einsum("ayz,az->ay", pm.dense_t, back)     # [A, Y]
     else:
-        nxt = chosen[a_ix, l_ix, ny[..., None]]                             # [A, Y, K, L]
-        g = reward + gamma * jnp.sum(pl * nxt, axis=(-2, -1))              # [A, Y]
+        parts = []
+        if pm.static_a:    # sum_l p(x'_l, o_l | x, y, a) chosen[a, l, y]
+            w = pm.pl_rows[:, x] * (chosen[np.asarray(pm.static_a)] if pm.other_a else chosen)
+            parts.append(jax.lax.fori_loop(1, l_n, lambda l, acc: acc + w[:, l], w[:, 0]))
+        if pm.other_a:
+            n_ix = jnp.arange(len(pm.other_a))[:, None, None, None]
+            nxt = chosen[oa][n_ix, l_ix, ny[..., None]]                      # [N, Y, K, L]
+            parts.append(jnp.sum(pl * nxt, axis=(-2, -1)))                  # [N, Y]
+        back = merge_actions(pm, *parts) if len(parts) == 2 else parts[0]  # [A, Y]
+        g = reward + gamma * back
     rb = reward @ belief                                                    # [A]
     q_low = rb + gamma * lo_succ.sum(axis=-1)
     a_low = jnp.argmax(q_low)
@@ -303,7 +366,11 @@ def _backup_point(pm: Prepared, st: Bounds, x: Array, belief: Array, single_x: b
     # corner interpolation b . corner (itself a valid upper bound, the sawtooth only lowers it)
     # at the others, so that a backup's sawtooth cost does not scale with A * L.
     corner_val = jnp.sum(rows * st.corner[own_all][row_own[:r_n]], -1)      # [R]
-    if SAW_ROWS < r_n:
+    if tiered and t_rows <= TIER_SAW_ROWS:
+        saw = _upper_saw_tiers(st, own_all, rows_pad, tiers)                 # [R+2]
+        ub_val = corner_val + saw[:r_n]
+        ub_here = belief @ st.corner[x] + saw[r_n]
+    elif SAW_ROWS < r_n:
         _, top = jax.lax.top_k(psucc.reshape(-1), SAW_ROWS)                 # [S]
         sel = jnp.concatenate([top, jnp.asarray([r_n], top.dtype)])         # [S+1] (+ node)
         saw = _upper_saw(st, own_all, rows_all[sel], row_own[sel], single_x)
