@@ -7,8 +7,9 @@ import pytest
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 REPO = Path(__file__).resolve().parents[1]
-# ../shared/benchmarks next to the checkout (CI clones with shared/ beside it).
-BENCHMARKS = REPO.parent / "shared" / "benchmarks"
+# The standard problems: $AVR_BENCHMARKS if set, else ../shared/benchmarks next to the checkout
+# (CI clones with shared/ beside it).
+BENCHMARKS = Path(os.environ.get("AVR_BENCHMARKS") or REPO.parent / "shared" / "benchmarks")
 
 
 def pytest_configure(config):
@@ -35,5 +36,5 @@ def pytest_collection_modifyitems(config, items):
 @pytest.fixture(scope="session")
 def benchmarks_dir() -> Path:
     if not BENCHMARKS.is_dir():
-        pytest.skip(f"benchmark problems not found at {BENCHMARKS}")
+        pytest.skip(f"benchmark problems not found at {BENCHMARKS} (set AVR_BENCHMARKS)")
     return BENCHMARKS
