@@ -11,6 +11,10 @@ Writes DIR/bench_solver.csv, DIR/bench_solver.md, DIR/bench_solver.json; one pro
 problem (and the solver's anytime lines every few seconds) on stderr.
 
     python -m experiments.bench_solver --out DIR [--problems Tiger,RockSample_4_4] [--timeout 60]
+        [--batch-variants 64]
+
+--batch-variants N also times N Tiger variants solved in one vmapped call against one after
+another (`experiments.bench_batch`, written to DIR/batch).
 
 Runs on whatever device jax picks (CPU, or a GPU if the jax build has one); the device is
 printed and recorded. SARSOP's reference values are read from the benchmarks README.
@@ -157,7 +161,12 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--episodes", type=int, default=1000, help="simulation episodes")
     ap.add_argument("--no-simulate", action="store_true", help="skip the policy simulation")
+    ap.add_argument("--batch-variants", type=int, default=0,
+                    help="also time N Tiger variants in one vmapped call vs one after another "
+                         "(experiments.bench_batch, written to OUT/batch; 0: skip)")
     args = ap.parse_args(argv)
+    if args.batch_variants < 0:
+        ap.error(f"--batch-variants must be >= 0, got {args.batch_variants}")
 
     if args.timeout <= 0:
         ap.error(f"--timeout must be > 0, got {args.timeout}")
@@ -216,6 +225,10 @@ def main(argv=None) -> int:
             f"{_fmt(row['within_1pct'])}  t(1%) {_fmt(row['t_within_1pct'], 1)} s")
         write_outputs(args.out, rows, meta)      # after every problem: partial results survive
     log(f"wrote {args.out}/bench_solver.csv, .md, .json")
+    if args.batch_variants:
+        from experiments import bench_batch
+        log(f"batch: {args.batch_variants} Tiger variants, vmapped vs one after another")
+        bench_batch.main(["--out", str(args.out / "batch"), "--variants", str(args.batch_variants)])
     return 0
 
 
