@@ -257,6 +257,8 @@ def _check_history(res):
     assert np.all(ups >= lows - 1e-4)
     # anytime: the lower bound at b0 never decreases (pruning keeps b0's best vector)
     assert np.all(np.diff(lows) >= -1e-5)
+    # ... and the upper bound never rises (point capping keeps the point that sets it at b0)
+    assert np.all(np.diff(ups) <= 1e-5 * max(1.0, float(np.abs(ups).max())))
     assert len(res.history) >= 2
 
 

@@ -681,14 +681,30 @@ def _prune_points(pts, corner: np.ndarray, block: int = 1024):
     return pb[keep], pv[keep], po[keep]
 
 
-def _newest_points(pts, cap: int):
+def _newest_points(pts, cap: int, starts=None, corner=None):
     """Keep the newest `cap` points of each owner: the upper bound only falls over time, so old
-    points are the likeliest to be superseded (any subset of points is a valid upper bound)."""
+    points are the likeliest to be superseded (any subset of points is a valid upper bound).
+
+    starts = (x [R], beliefs [R, Y]) with corner [X, Y]: also keep, for every start node, the
+    point that sets the sawtooth value there, so that the bounds at b0 never rise. (Without
+    it an old point at b0, not superseded because b0 had converged, was dropped: the VPR
+    planners' upper bounds at b0 rose from 54.6 to 56.2 as more rounds ran.)"""
     pb, pv, po = pts
     keep = np.zeros(len(pv), bool)
     for x in np.unique(po):
         ids = np.nonzero(po == x)[0]
         keep[ids[-cap:]] = True
+    if starts is not None and len(pv):
+        for x, b in zip(*starts):
+            ids = np.nonzero(po == x)[0]
+            if len(ids) == 0:
+                continue
+            q = pb[ids]
+            ratio = np.where(q > 0, b[None, :] / np.where(q > 0, q, 1.0), np.inf).min(-1)
+            term = ratio * (pv[ids] - q @ corner[x])
+            i = int(np.argmin(term))
+            if term[i] < 0:
+                keep[ids[i]] = True
     return pb[keep], pv[keep], po[keep]
 
 
@@ -1001,7 +1017,7 @@ def _ensure_room(pm: Prepared, st: Bounds, starts, initial_y, per_round: int, si
     if need_p:   # O(points^2): only to avoid growing the buffer (and recompiling)
         pts = _prune_points(pts, corner)
     if (need_p or prune) and OWNER_POINTS:
-        pts = _newest_points(pts, _owner_points(corner.shape[1]))
+        pts = _newest_points(pts, _owner_points(corner.shape[1]), starts, corner)
     if need_l or overflow:
         # Vectors are pruned only when their buffer is full: the greedy policy needs vectors at
         # beliefs that are no witness (pruning every 1.5x growth made TagAvoid.pomdp's policy
