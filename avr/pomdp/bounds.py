@@ -165,14 +165,13 @@ def _static_actions(nx: np.ndarray, ny: np.ndarray, p: np.ndarray):
     return static, x0[list(static)].astype(np.int32)
 
 
-def merge_actions(pm: "Prepared", static_part, other_part):
-    """Reassemble per-action results [S, ...] and [N, ...] in action order -> [A, ...]."""
-    if not pm.other_a:
-        return static_part
-    if not pm.static_a:
-        return other_part
+def merge_actions(pm: "Prepared", parts):
+    """Reassemble per-action results in action order -> [A, ...]. parts: [static [S, ...],
+    other [N, ...]], either left out when its action set is empty."""
+    if len(parts) == 1:
+        return parts[0]
     order = np.argsort(np.asarray(pm.static_a + pm.other_a))
-    return jnp.concatenate([static_part, other_part], axis=0)[order]
+    return jnp.concatenate(parts, axis=0)[order]
 
 
 def _owner_tiers(live_j: np.ndarray, ok: np.ndarray, succ: np.ndarray):
@@ -267,7 +266,7 @@ def _expect_next(pm: Prepared, value: Array) -> Array:
         else:
             idx = nx * y_n + ny
         parts.append(jnp.sum(pm.next_prob[oa] * value.reshape(-1)[idx], axis=-1))
-    return merge_actions(pm, *parts) if len(parts) == 2 else parts[0]
+    return merge_actions(pm, parts)
 
 
 def max_over_actions(q: Array) -> Array:

@@ -312,7 +312,7 @@ def _backup_point(pm: Prepared, st: Bounds, x: Array, belief: Array, single_x: b
             flat = (jnp.arange(n_a)[:, None, None, None] * l_n + l_ix) * y_n + ny[..., None]
             t_n = jnp.zeros(n_a * l_n * y_n, belief.dtype).at[flat.reshape(-1)].add(w.reshape(-1))
             parts.append(t_n.reshape(n_a, l_n, y_n))
-        tau = merge_actions(pm, *parts) if len(parts) == 2 else parts[0]   # [A, L, Y]
+        tau = merge_actions(pm, parts)   # [A, L, Y]
     psucc = tau.sum(-1)                                                     # [A, L]
     live = psucc > 0
     r_n = a_n * l_n
@@ -356,7 +356,7 @@ def _backup_point(pm: Prepared, st: Bounds, x: Array, belief: Array, single_x: b
             n_ix = jnp.arange(len(pm.other_a))[:, None, None, None]
             nxt = chosen[oa][n_ix, l_ix, ny[..., None]]                      # [N, Y, K, L]
             parts.append(jnp.sum(pl * nxt, axis=(-2, -1)))                  # [N, Y]
-        back = merge_actions(pm, *parts) if len(parts) == 2 else parts[0]  # [A, Y]
+        back = merge_actions(pm, parts)  # [A, Y]
         g = reward + gamma * back
     rb = reward @ belief                                                    # [A]
     q_low = rb + gamma * lo_succ.sum(axis=-1)
