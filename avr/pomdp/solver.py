@@ -213,12 +213,9 @@ def _lower_tiers(st: Bounds, owners: Array, rows: Array, tiers):
     init = [(jnp.full(r_ix.shape, -jnp.inf, rows.dtype), jnp.zeros(r_ix.shape, jnp.int32))
             for _, r_ix in tiers]
     res = jax.lax.fori_loop(0, n_chunks, body, init)
-    r_all = jnp.concatenate([r_ix.reshape(-1) for _, r_ix in tiers])
-    val = jnp.full(rows.shape[:1], -jnp.inf, rows.dtype).at[r_all].set(
-        jnp.concatenate([b.reshape(-1) for b, _ in res]))
-    arg = jnp.zeros(rows.shape[:1], jnp.int32).at[r_all].set(
-        jnp.concatenate([a.reshape(-1) for _, a in res]))
-    return val, arg
+    r_n = rows.shape[0]
+    return (_untier(tiers, [b for b, _ in res], r_n, -jnp.inf, rows.dtype),
+            _untier(tiers, [a for _, a in res], r_n, 0, jnp.int32))
 
 
 def _upper_saw_tiers(st: Bounds, owners: Array, rows: Array, tiers):
@@ -245,9 +242,15 @@ def _upper_saw_tiers(st: Bounds, owners: Array, rows: Array, tiers):
 
     init = [jnp.zeros(r_ix.shape, rows.dtype) for _, r_ix in tiers]
     low = jax.lax.fori_loop(0, n_chunks, body, init)
+    return _untier(tiers, low, rows.shape[0], 0.0, rows.dtype)
+
+
+def _untier(tiers, per_tier, size: int, fill, dtype):
+    """Per-tier results ([n, G] each) back in row order -> [size]; rows in no tier get `fill`
+    (the pad row, written by every padding slot, is never read)."""
     r_all = jnp.concatenate([r_ix.reshape(-1) for _, r_ix in tiers])
-    return jnp.zeros(rows.shape[:1], rows.dtype).at[r_all].set(
-        jnp.concatenate([v.reshape(-1) for v in low]))
+    return jnp.full((size,), fill, dtype).at[r_all].set(
+        jnp.concatenate([v.reshape(-1) for v in per_tier]))
 
 
 def _upper_saw(st: Bounds, owners: Array, rows: Array, row_owner: Array, single_x: bool):
