@@ -4,7 +4,7 @@
 
 Stages (each cached under cfg.cache_dir, keyed by a hash of its inputs and of the source of the
 modules it runs, so that a rerun only redoes what changed):
-  1. VP-tree recogniser: training views of every class at yaw 0 (avr.aor.recognition);
+  1. VP-tree recogniser: training views of every class at yaw 0 (avr.aor.classifier);
   2. observation model Pr(o | v, h) from noisy simulated scans (avr.aor.obsmodel);
   3. viewpoint table per object position: IK configuration, reachability, J_M = 1/man(q),
      J_E = ||g(q)||^2 of every planning viewpoint (avr.robot);
@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from avr.aor.recognition import json_default
+from avr.aor.cache import json_default
 from experiments.aor_config import Config, ConfigError, load_config
 
 METHODS = ("proposed", "nvp", "greedy", "random", "static")
@@ -95,28 +95,28 @@ def class_ids(cfg: Config) -> tuple:
 
 
 def perception_settings(cfg: Config):
-    from avr.aor import recognition
+    from avr.aor import features
     p = cfg.perception
-    return recognition.PerceptionSettings(
+    return features.PerceptionSettings(
         width=p.width, height=p.height, noise=p.noise, normal_radius=p.normal_radius,
         fpfh_radius=p.fpfh_radius, keypoint_leaf=p.keypoint_leaf, segment_gate=p.segment_gate,
-        cluster_radius=p.cluster_radius)
+        cluster_radius=p.cluster_radius, instance_jitter=p.instance_jitter)
 
 
 def planning_grid(cfg: Config):
-    from avr.aor import recognition
+    from avr.aor import viewgrid
     v = cfg.viewpoints
-    return recognition.ViewGrid.ring(v.azimuth_step_deg, v.elevations_deg, v.radius, v.look_height)
+    return viewgrid.ViewGrid.ring(v.azimuth_step_deg, v.elevations_deg, v.radius, v.look_height)
 
 
 def build_perception(cfg: Config, progress: bool):
     """Stages 1-2: the recogniser and the observation model (both cached by avr.aor)."""
-    from avr.aor import obsmodel, recognition
+    from avr.aor import classifier, obsmodel, viewgrid
     p = cfg.perception
-    train_grid = recognition.ViewGrid.ring(p.train_azimuth_step_deg, p.train_elevations_deg,
+    train_grid = viewgrid.ViewGrid.ring(p.train_azimuth_step_deg, p.train_elevations_deg,
                                            cfg.viewpoints.radius, cfg.viewpoints.look_height)
     t = time.perf_counter()
-    rec = recognition.build_recogniser(class_ids(cfg), train_grid, perception_settings(cfg),
+    rec = classifier.build_recogniser(class_ids(cfg), train_grid, perception_settings(cfg),
                                        branching=p.tree_branching, depth=p.tree_levels,
                                        seed=cfg.seed, cache_dir=cfg.cache_dir, progress=progress)
     log(f"recogniser: {rec.vp_tree.num_docs} training views, {time.perf_counter() - t:.1f} s")

@@ -33,6 +33,10 @@ class PerceptionConfig:
     fpfh_radius: float = 0.063
     segment_gate: float = 0.08       # m: a segment belongs to an object within this of its centre
     cluster_radius: float = 0.015    # m: Euclidean clustering distance of the segmentation
+    # Test objects are instances, not the prototypes: each test scan sees every object scaled by
+    # 1 + instance_jitter * N(0, 1) radially and, independently, vertically (clipped at 2.5
+    # sigma). Training views and the observation-model scans use the prototypes (jitter 0).
+    instance_jitter: float = 0.0
 
 
 @dataclass(frozen=True)

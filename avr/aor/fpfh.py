@@ -20,6 +20,8 @@ histogram values rectified to [0, 100] with values below 0.005 set to 0.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy import sparse
 from scipy.spatial import cKDTree
@@ -298,3 +300,17 @@ def fpfh_bag(points, camera_position=None, normal_radius: float = NORMAL_RADIUS,
     keys = uniform_keypoints(points, keypoint_leaf)
     feats = fpfh(points, normals, feature_radius, query_indices=keys, max_nn=max_nn, convention=convention)
     return rectify(feats) if rectified else feats
+
+
+@dataclass(frozen=True)
+class FeatureParams:
+    """The FPFH front end (fpfh.fpfh_bag arguments) a database was built with."""
+    normal_radius: float = NORMAL_RADIUS
+    feature_radius: float = FEATURE_RADIUS
+    keypoint_leaf: float = KEYPOINT_LEAF
+    convention: str = "pcl"
+    rectified: bool = True
+
+    def bag(self, points, camera_position=None) -> np.ndarray:
+        return fpfh_bag(points, camera_position, self.normal_radius, self.feature_radius,
+                        self.keypoint_leaf, self.convention, self.rectified)

@@ -13,10 +13,16 @@ classes merged to one), N scans per (v, f), O observations, K classes.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from avr.aor import objects
+from avr.aor.cache import PERCEPTION_MODULES, cache_key, progress_bar
+from avr.aor.features import PerceptionSettings, observe, single_object_scene
+from avr.aor.viewgrid import ViewGrid
 
 # Scans for Pr(o | v, h) are taken at the 12 azimuths of the 30-degree yaw grid.
 NUM_REL_AZIMUTHS = 12
@@ -37,6 +43,13 @@ class ObservationLayout:
     @property
     def missed(self) -> int:
         return self.num_observations - 1
+
+
+def prototype_settings(settings: PerceptionSettings) -> PerceptionSettings:
+    """The settings of the model-building scans: the class prototypes M_c (instance_jitter 0), as
+    NVP learns Pr(o | v, h) from simulated scans of the training models; test scans see jittered
+    instances."""
+    return dataclasses.replace(settings, instance_jitter=0.0)
 
 
 def _periods(yaw_period) -> np.ndarray:
@@ -123,11 +136,10 @@ def laplace_confusion(counts, alpha: float) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------
 # Simulated scans (perception in the loop) and the assembled model.
 
-def scan_grid(planning_grid) -> "recognition.ViewGrid":
+def scan_grid(planning_grid) -> ViewGrid:
     """The grid the observation-model scans are taken on: the 12 relative azimuths of the
     30-degree yaw grid at the planning grid's elevations, radius and look height."""
-    from avr.aor import recognition
-    return recognition.ViewGrid.ring(360.0 / NUM_REL_AZIMUTHS, planning_grid.elevations_deg,
+    return ViewGrid.ring(360.0 / NUM_REL_AZIMUTHS, planning_grid.elevations_deg,
                                      planning_grid.radius, planning_grid.look_height)
 
 
@@ -140,7 +152,7 @@ def simulate_relative_scans(recogniser, class_ids, grid, scans: int, seed: int,
 
     Returns top_class [C, Vr, N] int (-1 missed), top_yaw [C, Vr, N] rad (the yaw estimate),
     centroid [C, Vr, N, 3] (NaN when missed), num_points [C, Vr, N], class_ids [C]. See
-    avr.aor.recognition for the equivariance that turns these into Pr(o | v, h) for every yaw.
+    avr.aor.classifier for the equivariance that turns these into Pr(o | v, h) for every yaw.
 
     symmetric_shortcut: for a rotationally symmetric class the scans from azimuth a are the scans
     from azimuth 0 rotated by a (exactly, up to the pixel grid), so only azimuth 0 is simulated
@@ -151,7 +163,6 @@ def simulate_relative_scans(recogniser, class_ids, grid, scans: int, seed: int,
     recogniser's training inputs, the class, grid, scans, seed and the perception sources, so an
     interrupted run resumes with the classes already done.
     """
-    from avr.aor import objects, recognition
     class_ids = tuple(int(objects.class_index(c)) for c in class_ids)
     if scans < 1:
         raise ValueError(f"simulate_relative_scans: scans must be >= 1, got {scans}")
@@ -164,12 +175,12 @@ def simulate_relative_scans(recogniser, class_ids, grid, scans: int, seed: int,
     def path_of(c):
         if cache_dir is None:
             return None
-        key = recognition.cache_key("obsscans", dict(
+        key = cache_key("obsscans", dict(
             recogniser=dict(classes=recogniser.class_ids, grid=recogniser.train_grid,
-                            settings=recogniser.settings, tree_nodes=recogniser.vp_tree.tree.num_nodes,
+                            settings=prototype_settings(recogniser.settings), tree_nodes=recogniser.vp_tree.tree.num_nodes,
                             tree_checksum=float(recogniser.vp_tree.tree.centroids.sum())),
             cls=c, grid=grid, scans=scans, seed=seed, shortcut=symmetric_shortcut),
-            modules=recognition._PERCEPTION_MODULES + ("obsmodel",))
+            modules=PERCEPTION_MODULES + ("obsmodel",))
         return Path(cache_dir) / f"obsscans-{key}.npz"
 
     chunks, todo = {}, []
@@ -181,7 +192,7 @@ def simulate_relative_scans(recogniser, class_ids, grid, scans: int, seed: int,
         else:
             todo.append(ci)
     total = sum(grid.num_elevations if symmetric[ci] else grid.num for ci in todo) * scans
-    bar = recognition._progress_bar(total, "obs model scans", progress) if todo else None
+    bar = progress_bar(total, "obs model scans", progress) if todo else None
     for ci in todo:
         c = class_ids[ci]
         chunks[c] = _scan_class(recogniser, c, grid, scans, seed, symmetric[ci], bar)
@@ -201,20 +212,20 @@ def simulate_relative_scans(recogniser, class_ids, grid, scans: int, seed: int,
 
 def _scan_class(recogniser, c: int, grid, scans: int, seed: int, shortcut: bool, bar) -> dict:
     """Scans of one class for `simulate_relative_scans`: arrays [Vr, N(, 3)]."""
-    from avr.aor import recognition
     poses = grid.poses()
+    settings = prototype_settings(recogniser.settings)
     v_n = grid.num
     top_class = np.full((v_n, scans), -1, np.int64)
     top_yaw = np.zeros((v_n, scans))
     centroid = np.full((v_n, scans, 3), np.nan)
     num_points = np.zeros((v_n, scans), np.int64)
-    scene = recognition.single_object_scene(c)
+    scene = single_object_scene(c)
     views = [k for k in range(v_n) if not shortcut or grid.azimuth_index[k] == 0]
     for k in views:
         az = grid.azimuth[k]
         for n in range(scans):
             rng = np.random.default_rng([seed, 2, int(c), k, n])
-            ob = recogniser.observe(scene, poses[k], (0.0, 0.0), rng)
+            ob = observe(scene, poses[k], (0.0, 0.0), settings, rng)
             top_class[k, n], top_yaw[k, n] = recogniser.classify(ob, az)
             centroid[k, n] = ob.centroid
             num_points[k, n] = ob.num_points
@@ -285,7 +296,7 @@ class ObservationModel:
     class_ids: tuple          # [K] catalogue class index of model class k
     hyps: HypothesisSet
     layout: ObservationLayout
-    grid: object              # recognition.ViewGrid of the planning viewpoints
+    grid: object              # viewgrid.ViewGrid of the planning viewpoints
 
     @property
     def num_observations(self) -> int:
@@ -312,7 +323,6 @@ def observation_model(recogniser, grid, scans: int = 10, seed: int = 0, yaw_bins
     hypothesis per symmetric class (yaw undefined) and yaw mod pi for 2-fold ones; False keeps all
     12 yaws of every class (identical rows for symmetric classes).
     """
-    from avr.aor import objects
     class_ids = tuple(recogniser.class_ids) if classes is None else \
         tuple(int(objects.class_index(c)) for c in classes)
     extra = set(recogniser.class_ids) - set(class_ids)

@@ -12,7 +12,7 @@ of Atanasov et al. used as the static classifier of paper 2.
   L1-normalised and non-negative, ||q - d||_1 = 2 - 2 sum_i min(q_i, d_i), which is how it is
   computed over the sparse words of q.
 * Training from simulated views (scan -> segment -> FPFH bag per view) lives in
-  `avr.aor.recognition.build_recogniser`, which also caches the database on disk.
+  `avr.aor.classifier.build_recogniser`, which also caches the database on disk.
 """
 from __future__ import annotations
 
@@ -24,6 +24,7 @@ import numpy as np
 from scipy import sparse
 
 from avr.aor import fpfh as fpfh_mod
+from avr.aor.fpfh import FeatureParams  # noqa: F401  (defined with the features it sets)
 from avr.aor import objects
 
 _QUANTIZE_CHUNK = 8192   # features per chunk in the tree descent ([chunk, k, D] distances)
@@ -157,20 +158,6 @@ class VocabTree:
 
 # ----------------------------------------------------------------------------------------------
 # The VP-tree database
-
-@dataclass(frozen=True)
-class FeatureParams:
-    """The FPFH front end (fpfh.fpfh_bag arguments) a database was built with."""
-    normal_radius: float = fpfh_mod.NORMAL_RADIUS
-    feature_radius: float = fpfh_mod.FEATURE_RADIUS
-    keypoint_leaf: float = fpfh_mod.KEYPOINT_LEAF
-    convention: str = "pcl"
-    rectified: bool = True
-
-    def bag(self, points, camera_position=None) -> np.ndarray:
-        return fpfh_mod.fpfh_bag(points, camera_position, self.normal_radius, self.feature_radius,
-                                 self.keypoint_leaf, self.convention, self.rectified)
-
 
 def _l1_rows(mat: sparse.csr_matrix) -> sparse.csr_matrix:
     sums = np.asarray(mat.sum(axis=1)).ravel()
