@@ -59,23 +59,44 @@ def _existing_file(path) -> Path:
     return path
 
 
+# Output formats, chosen by the name of the file to write (input formats are told by content).
 MODEL_SUFFIXES = (".pomdp", ".pomdpx")
 
 
 def _check_suffix(path: Path) -> None:
     if path.suffix.lower() not in MODEL_SUFFIXES:
-        raise CliError(f"{path}: unknown model format {path.suffix or '(no extension)'!r}; "
+        raise CliError(f"{path}: unknown output format {path.suffix or '(no extension)'!r}; "
                        f"use .pomdp or .pomdpx")
 
 
 def _load_model(path: Path):
-    """Read a model; any error of reading or validating it is the file's fault (one line)."""
+    """Read a model (Cassandra or POMDPX, told by content); any error of reading or validating
+    it is the file's fault (one line)."""
     from avr.pomdp.io import load_model
-    _check_suffix(path)
     try:
         return load_model(str(path))
     except ValueError as err:       # ParseError and ModelError are ValueErrors
         raise CliError(_with_source(str(err), path)) from None
+
+
+def _check_solvable(model, path: Path) -> None:
+    """The solver bounds values with 1 / (1 - discount): refuse discount 1 at the file's line,
+    before anything compiles."""
+    if not model.discount < 1.0:
+        from avr.pomdp.io import discount_line
+        line = discount_line(str(path))
+        raise CliError(f"{path}:{line}: discount {float(model.discount):g}: the solver needs a "
+                       f"discount in (0, 1) for bounded values" if line else
+                       f"{path}: discount {float(model.discount):g}: the solver needs a discount "
+                       f"in (0, 1) for bounded values")
+
+
+def _write_file(writer, target: Path, what: str) -> None:
+    """Run writer(); a file that cannot be written is one line naming it."""
+    try:
+        writer()
+    except OSError as err:
+        raise CliError(f"{target}: cannot write {what}: {err.strerror or err}") from None
 
 
 def _read_policy(path: Path):
@@ -176,6 +197,7 @@ def _solve(path: Path, timeout: float, precision: float, seed: int, policy_out, 
     _compile_cache()
     from avr.pomdp.solver import solve
     model = _load_model(path)
+    _check_solvable(model, path)
     sizes = model_sizes(model)
     if not quiet:
         print(f"avr: solving {path} ({_describe(sizes)}), timeout {timeout:g} s, "
@@ -184,7 +206,8 @@ def _solve(path: Path, timeout: float, precision: float, seed: int, policy_out, 
                    progress=None if quiet else _progress_printer())
     if policy_out is not None:
         from avr.pomdp.io import write_policy
-        write_policy(result.alphas, str(policy_out), model=model)
+        _write_file(lambda: write_policy(result.alphas, str(policy_out), model=model),
+                    Path(policy_out), "the policy")
     summary = {"lower": _finite(result.lower), "upper": _finite(result.upper),
                "time_s": float(result.time_s), "num_alpha": int(result.num_alpha), **sizes}
     return model, result, summary
@@ -200,7 +223,11 @@ def cmd_solve(args) -> int:
         # Fail before a long solve, not after it.
         raise CliError(f"--policy-out {args.policy_out}: directory "
                        f"{Path(args.policy_out).resolve().parent} does not exist")
-    _, _, summary = _solve(path, args.timeout, args.precision, args.seed, args.policy_out)
+    from avr.pomdp.model import ModelError
+    try:
+        _, _, summary = _solve(path, args.timeout, args.precision, args.seed, args.policy_out)
+    except ModelError as err:       # the solver refusing this model: the file's fault
+        raise CliError(_with_source(str(err), path)) from None
     if args.json:
         _emit_json(summary)
     else:
@@ -300,7 +327,7 @@ def cmd_convert(args) -> int:
     _check_suffix(target)
     model = _load_model(source)
     from avr.pomdp.io import save_model
-    save_model(model, str(target))
+    _write_file(lambda: save_model(model, str(target)), target, "the model")
     print(f"avr: wrote {target}", file=sys.stderr)
     return 0
 

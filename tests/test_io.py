@@ -53,7 +53,7 @@ def assert_same_flat(a, b, tol=F32):
     np.testing.assert_allclose(fa.observation, fb.observation, atol=tol, rtol=0)
     np.testing.assert_allclose(fa.reward, fb.reward, atol=1e-5, rtol=1e-6)
     np.testing.assert_allclose(fa.initial_belief, fb.initial_belief, atol=tol, rtol=0)
-    assert fa.discount == pytest.approx(fb.discount, abs=1e-7)
+    assert float(fa.discount) == pytest.approx(float(fb.discount), abs=1e-7)
 
 
 def assert_same_momdp(a, b, tol=F32):

@@ -26,7 +26,29 @@ ROW_SUM_TOL = 1e-3
 
 
 class ModelError(ValueError):
-    """A model is malformed: the message names the array, action and state."""
+    """A model is malformed: the message names the array, action and state.
+
+    Structured fields let a file reader map the error to the line that set the entry without
+    parsing the message: `array` ("transition", "observation", "reward", "initial_x",
+    "initial_y", "initial_belief", "discount", "next_x", "next_y", "next_state" or a shape
+    name), `index` (tuple of ints into that array, or None for the whole array), `axes` (the
+    axis name of each index position, None where an axis is not shown) and `value` (the bad
+    entry or row sum, when there is one). `source` is the prefix of the message (a file name)."""
+
+    def __init__(self, message: str, *, array: Optional[str] = None, index=None, axes=(),
+                 value=None, source: Optional[str] = None):
+        self.detail = str(message)
+        self.array = array
+        self.index = None if index is None else tuple(int(i) for i in index)
+        self.axes = tuple(axes)
+        self.value = value
+        self.source = source
+        super().__init__(f"{source}: {message}" if source else str(message))
+
+    def with_source(self, source: str) -> "ModelError":
+        """The same error, its message prefixed by `source`."""
+        return ModelError(self.detail, array=self.array, index=self.index, axes=self.axes,
+                          value=self.value, source=source)
 
 
 @struct.dataclass
@@ -132,7 +154,8 @@ def _check_finite_nonneg(name: str, arr: np.ndarray, index_names: Sequence[str])
     if bad.any():
         idx = tuple(int(i) for i in np.argwhere(bad)[0])
         where = _where(index_names, idx)
-        raise ModelError(f"{name}: entry at {where} is {float(arr[idx])!r} (must be finite and >= 0)")
+        raise ModelError(f"{name}: entry at {where} is {float(arr[idx])!r} (must be finite and >= 0)",
+                         array=name, index=idx, axes=index_names, value=float(arr[idx]))
 
 
 def _check_rows(name: str, sums: np.ndarray, index_names: Sequence[str], tol: float) -> None:
@@ -141,7 +164,8 @@ def _check_rows(name: str, sums: np.ndarray, index_names: Sequence[str], tol: fl
         idx = tuple(int(i) for i in np.argwhere(bad)[0])
         where = _where(index_names, idx)
         at = f" row at {where}" if where else ""
-        raise ModelError(f"{name}:{at} sums to {sums[idx]:.6g}, not 1 (tolerance {tol:g})")
+        raise ModelError(f"{name}:{at} sums to {sums[idx]:.6g}, not 1 (tolerance {tol:g})",
+                         array=name, index=idx, axes=index_names, value=float(sums[idx]))
 
 
 def _renormalise(arr: np.ndarray, axis) -> np.ndarray:
@@ -181,30 +205,39 @@ def make_momdp(next_x, next_y, next_prob, observation, reward, initial_x, initia
     initial_y = np.asarray(initial_y, dtype=np.float64)
     try:
         if next_prob.ndim != 4:
-            raise ModelError(f"next_prob must be [A, X, Y, K], got shape {next_prob.shape}")
+            raise ModelError(f"next_prob must be [A, X, Y, K], got shape {next_prob.shape}",
+                             array="next_prob")
         a, x, y, _ = next_prob.shape
         if next_x.shape != next_prob.shape or next_y.shape != next_prob.shape:
             raise ModelError(f"next_x {next_x.shape}, next_y {next_y.shape} and next_prob "
-                             f"{next_prob.shape} must have one shape [A, X, Y, K]")
+                             f"{next_prob.shape} must have one shape [A, X, Y, K]",
+                             array="next_x")
         if observation.ndim != 4 or observation.shape[:3] != (a, x, y):
-            raise ModelError(f"observation must be [A={a}, X={x}, Y={y}, O], got {observation.shape}")
+            raise ModelError(f"observation must be [A={a}, X={x}, Y={y}, O], got {observation.shape}",
+                             array="observation")
         if reward.shape != (a, x, y):
-            raise ModelError(f"reward must be [A={a}, X={x}, Y={y}], got {reward.shape}")
+            raise ModelError(f"reward must be [A={a}, X={x}, Y={y}], got {reward.shape}",
+                             array="reward")
         if initial_x.shape != (x,):
-            raise ModelError(f"initial_x must be [X={x}], got {initial_x.shape}")
+            raise ModelError(f"initial_x must be [X={x}], got {initial_x.shape}", array="initial_x")
         if initial_y.shape == (y,):
             initial_y = np.broadcast_to(initial_y, (x, y)).copy()
         if initial_y.shape != (x, y):
-            raise ModelError(f"initial_y must be [Y={y}] or [X={x}, Y={y}], got {initial_y.shape}")
+            raise ModelError(f"initial_y must be [Y={y}] or [X={x}, Y={y}], got {initial_y.shape}",
+                             array="initial_y")
         if not (0.0 < float(discount) <= 1.0):
-            raise ModelError(f"discount must be in (0, 1], got {discount!r}")
+            raise ModelError(f"discount must be in (0, 1], got {discount!r}", array="discount",
+                             value=discount)
         for nm, ids, hi in (("next_x", next_x, x), ("next_y", next_y, y)):
             bad = (ids < 0) | (ids >= hi)
             if bad.any():
                 i = tuple(int(v) for v in np.argwhere(bad)[0])
                 at = f"state={i[2]}" if _flat else f"x={i[1]}, y={i[2]}"
                 raise ModelError(f"{'next_state' if _flat else nm}: successor id {ids[i]} out of "
-                                 f"range [0, {hi}) at action={i[0]}, {at}")
+                                 f"range [0, {hi}) at action={i[0]}, {at}",
+                                 array="next_state" if _flat else nm, index=i,
+                                 axes=("action", None, "state", "slot") if _flat
+                                 else ("action", "x", "y", "slot"), value=int(ids[i]))
         axes = ("action", None, "state") if _flat else ("action", "x", "y")
         end_axes = ("action", None, "state'") if _flat else ("action", "x'", "y'")
         _check_finite_nonneg("transition", next_prob, axes + ("slot",))
@@ -220,7 +253,8 @@ def make_momdp(next_x, next_y, next_prob, observation, reward, initial_x, initia
         _check_rows("observation", np.where(reach, obs_sum, 1.0), end_axes, tol)
         if not np.isfinite(reward).all():
             i = tuple(int(v) for v in np.argwhere(~np.isfinite(reward))[0])
-            raise ModelError(f"reward: entry at {_where(axes, i)} is {float(reward[i])!r}")
+            raise ModelError(f"reward: entry at {_where(axes, i)} is {float(reward[i])!r}",
+                             array="reward", index=i, axes=axes, value=float(reward[i]))
         _check_finite_nonneg("initial_x", initial_x, ("x",))
         _check_rows("initial_x", np.array(initial_x.sum()), (), tol)
         init_name, init_axes = ("initial_belief", (None, "state")) if _flat else ("initial_y", ("x", "y"))
@@ -228,7 +262,7 @@ def make_momdp(next_x, next_y, next_prob, observation, reward, initial_x, initia
         # Only the rows of x values that can start need to be distributions.
         _check_rows(init_name, np.where(initial_x > 0, initial_y.sum(-1), 1.0), init_axes[:1], tol)
     except ModelError as err:
-        raise ModelError(f"{source}: {err}") from None
+        raise err.with_source(source) from None
     next_prob = _renormalise(next_prob, -1)
     observation = np.where(obs_sum[..., None] > 0, _renormalise(observation, -1), observation)
     return MOMDP(
@@ -251,10 +285,12 @@ def make_pomdp(transition=None, observation=None, reward=None, discount=0.95, in
     if transition is not None:
         transition = np.asarray(transition, dtype=np.float64)
         if transition.ndim != 3 or transition.shape[1] != transition.shape[2]:
-            raise ModelError(f"{source}: transition must be [A, S, S], got {transition.shape}")
+            raise ModelError(f"transition must be [A, S, S], got {transition.shape}",
+                             array="transition", source=source)
         next_state, next_prob = dense_to_successors(transition)
     if next_state is None or next_prob is None:
-        raise ModelError(f"{source}: give a transition tensor or next_state/next_prob lists")
+        raise ModelError("give a transition tensor or next_state/next_prob lists",
+                         array="transition", source=source)
     next_state = np.asarray(next_state)
     next_prob = np.asarray(next_prob)
     observation = np.asarray(observation)
@@ -263,11 +299,14 @@ def make_pomdp(transition=None, observation=None, reward=None, discount=0.95, in
     if initial_belief is None:
         initial_belief = np.full((max(s, 1),), 1.0 / max(s, 1))
     if next_prob.ndim != 3:
-        raise ModelError(f"{source}: next_prob must be [A, S, K], got {next_prob.shape}")
+        raise ModelError(f"next_prob must be [A, S, K], got {next_prob.shape}", array="next_prob",
+                         source=source)
     if observation.ndim != 3:
-        raise ModelError(f"{source}: observation must be [A, S, O], got {observation.shape}")
+        raise ModelError(f"observation must be [A, S, O], got {observation.shape}",
+                         array="observation", source=source)
     if reward.ndim != 2:
-        raise ModelError(f"{source}: reward must be [A, S], got {reward.shape}")
+        raise ModelError(f"reward must be [A, S], got {reward.shape}", array="reward",
+                         source=source)
     a = next_prob.shape[0]
     initial_belief = np.asarray(initial_belief)
     for nm, arr, want in (("next_state", next_state.shape, next_prob.shape),
@@ -279,7 +318,7 @@ def make_pomdp(transition=None, observation=None, reward=None, discount=0.95, in
                     "observation": f"[A={a}, S={s}, O]", "reward": f"[A={a}, S={s}]",
                     "initial_belief": f"[S={s}]"}[nm]
             full = observation.shape if nm == "observation" else arr
-            raise ModelError(f"{source}: {nm} must be {dims}, got {tuple(full)}")
+            raise ModelError(f"{nm} must be {dims}, got {tuple(full)}", array=nm, source=source)
     m = make_momdp(
         np.zeros_like(next_state)[:, None], next_state[:, None], next_prob[:, None],
         observation[:, None], reward[:, None], np.ones(1), np.asarray(initial_belief)[None],

@@ -1,7 +1,8 @@
 """File formats: Cassandra `.pomdp`, APPL `.pomdpx`, SARSOP `.policy` (see docs/formats.md).
 
-    load_model(path)           .pomdp -> POMDP; .pomdpx -> MOMDP if a state variable is fully
-                               observed, else POMDP
+    load_model(path)           Cassandra -> POMDP; POMDPX -> MOMDP if a state variable is fully
+                               observed, else POMDP (format told by content, not by name)
+    model_format(path)         ".pomdp" / ".pomdpx" by content (ParseError for anything else)
     save_model(model, path)    by extension (.pomdp writes a MOMDP flat via to_flat)
     convert(in_path, out_path) load_model + save_model
     read_policy / write_policy SARSOP alpha-vector policies <-> AlphaVectors
@@ -12,12 +13,13 @@ from __future__ import annotations
 import os
 
 from avr.pomdp.io.cassandra import read_pomdp, write_pomdp
+from avr.pomdp.io.common import discount_line, sniff_format
 from avr.pomdp.io.errors import ParseError
 from avr.pomdp.io.policy_xml import read_policy, write_policy
 from avr.pomdp.io.pomdpx import read_pomdpx, write_pomdpx
 
-__all__ = ["ParseError", "convert", "load_model", "read_policy", "read_pomdp", "read_pomdpx",
-           "save_model", "write_policy", "write_pomdp", "write_pomdpx"]
+__all__ = ["ParseError", "convert", "discount_line", "load_model", "model_format", "read_policy",
+           "read_pomdp", "read_pomdpx", "save_model", "write_policy", "write_pomdp", "write_pomdpx"]
 
 
 def _kind(path) -> str:
@@ -28,9 +30,16 @@ def _kind(path) -> str:
     return ext
 
 
+def model_format(path) -> str:
+    """".pomdpx" or ".pomdp" by the file's content (XML or Cassandra statements), whatever its
+    name says, as SARSOP decides. Raises ParseError for an empty file or other content."""
+    return sniff_format(path)
+
+
 def load_model(path):
-    """Read a .pomdp (-> POMDP) or .pomdpx (-> MOMDP/POMDP) file. Raises ParseError."""
-    return read_pomdp(path) if _kind(path) == ".pomdp" else read_pomdpx(path)
+    """Read a Cassandra (-> POMDP) or POMDPX (-> MOMDP/POMDP) file, the format told by content.
+    Raises ParseError."""
+    return read_pomdp(path) if sniff_format(path) == ".pomdp" else read_pomdpx(path)
 
 
 def save_model(model, path) -> None:

@@ -26,7 +26,9 @@ import re
 
 import numpy as np
 
-from avr.pomdp.io.errors import ParseError, is_float as _is_float, float_formatter, format_float
+from avr.pomdp.io.common import (expected_reward, model_error_line, pack_rows, parse_floats,
+                                 read_bytes)
+from avr.pomdp.io.errors import ParseError, float_formatter, format_float
 from avr.pomdp.model import ROW_SUM_TOL, ModelError, POMDP, make_pomdp, to_flat
 
 _NAME = re.compile(r"^[A-Za-z][^\s:#*]*$")
@@ -68,8 +70,11 @@ class _Tokens:
         if hashes.size:
             # '#' to the end of its line -> spaces (offsets, hence line numbers, are kept).
             stop = np.searchsorted(newlines, hashes)
-            stop = np.where(stop < newlines.size, newlines[np.minimum(stop, newlines.size - 1)],
-                            b.size)
+            if newlines.size:
+                stop = np.where(stop < newlines.size,
+                                newlines[np.minimum(stop, newlines.size - 1)], b.size)
+            else:                                   # one line, no newline: comment to the end
+                stop = np.full(hashes.size, b.size)
         if 0 < hashes.size <= 10_000:
             b = b.copy()
             for h, e in zip(hashes.tolist(), stop.tolist()):
@@ -246,6 +251,7 @@ class _Cassandra:
         self.maps = {}       # kind -> {token: index}
         self.start = None
         self.start_stmt = None
+        self.discount_stmt = None
 
     # ------------------------------------------------------------------ errors and lookups
     def line_at(self, pos: int) -> int:
@@ -280,13 +286,10 @@ class _Cassandra:
         return self.lookup(toks[0], kind, i)
 
     def numbers(self, toks, count: int, i: int, what: str, prob: bool) -> np.ndarray:
-        try:
-            arr = np.array(toks, dtype=np.float64)
-        except ValueError:
-            bad = next(t for t in toks if not _is_float(t))
+        arr, bad = parse_floats(toks)
+        if arr is None:
             body = self.body(i)
-            raise self.error(i, f"{what}: {bad!r} is not a number", _token_offset(body, bad)) \
-                from None
+            raise self.error(i, f"{what}: {bad!r} is not a number", _token_offset(body, bad))
         if arr.size != count:
             raise self.error(i, f"{what}: expected {count} numbers, got {arr.size}")
         if not np.isfinite(arr).all():
@@ -473,6 +476,7 @@ class _Cassandra:
                 raise self.error(i, f"discount: expected one number, got {body.strip()!r}")
             try:
                 self.discount = float(toks[0])
+                self.discount_stmt = i
             except ValueError:
                 raise self.error(i, f"discount: {toks[0]!r} is not a number") from None
             if not (0.0 < self.discount <= 1.0):
@@ -789,14 +793,23 @@ class _Cassandra:
                 hit = (next_state[sa, ss] == t)[..., None]          # [a, s, K, 1]
                 target[...] = np.where(hit, value, target)
         flush(np.iinfo(np.int64).max)
-        p = next_prob.astype(np.float64)
-        if need_o:
-            o_next = obs[np.arange(A)[:, None, None], next_state]   # [A, S, K, O]
-            per_slot = (o_next * grid).sum(-1)                      # [A, S, kk]
-        else:
-            per_slot = grid[..., 0]
-        reward = (p * per_slot).sum(-1) if need_k else per_slot[..., 0] * p.sum(-1)
+        # A reward over observations needs every successor slot even when it names no s':
+        # O(o | s', a) differs between successors (R: * : * : * : o r).
+        o_next = obs[np.arange(A)[:, None, None], next_state] if need_o else None  # [A, S, K, O]
+        reward = expected_reward(grid, next_prob, o_next)
         return -reward if self.values == "cost" else reward
+
+    def reward_lines(self):
+        """Line of the last R statement writing each (a, s), as [A, 1, S] (0: none)."""
+        A, S = self.sizes["action"], self.sizes["state"]
+        out = np.zeros((A, S), np.int64)
+        fa, fs, _, fstmt = self.r_fast
+        stmts = [(int(st), int(a), int(s_)) for a, s_, st in zip(fa, fs, fstmt)] + \
+                [(r[0], r[1], r[2]) for r in self.r_rules]
+        for st, a, s_ in sorted(stmts):
+            out[slice(None) if a is None else a, slice(None) if s_ is None else s_] = \
+                self.lines[st]
+        return out[:, None, :]
 
     # ------------------------------------------------------------------ assembly
     def build(self) -> POMDP:
@@ -810,17 +823,12 @@ class _Cassandra:
             if row_stmt[r] < 0:
                 raise self.error(-1, f"no T: entries for {where} (file ends without them)")
             raise self.error(int(row_stmt[r]), f"T: row for {where} sums to {sums[r]:.6g}, not 1")
-        counts = np.bincount(row, minlength=A * S)
-        k = max(int(counts.max(initial=1)), 1)
-        first = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        rank = np.arange(row.size) - first[row]
-        next_state = np.broadcast_to((np.arange(A * S) % S)[:, None], (A * S, k)).copy()
-        next_prob = np.zeros((A * S, k))
-        next_state[row, rank] = t
-        next_prob[row, rank] = v
+        cols, next_prob, _ = pack_rows(row, t, v, A * S)
+        # padding slots point at the row's own state
+        next_state = np.where(cols >= 0, cols, (np.arange(A * S) % S)[:, None])
         next_prob /= sums[:, None]
-        next_state = next_state.reshape(A, S, k)
-        next_prob = next_prob.reshape(A, S, k)
+        next_state = next_state.reshape(A, S, -1)
+        next_prob = next_prob.reshape(A, S, -1)
 
         obs = self.obs
         reach = np.zeros(A * S, dtype=bool)
@@ -845,12 +853,23 @@ class _Cassandra:
                 action_names=self.names["action"], observation_names=self.names["observation"],
                 state_names=self.names["state"], source=self.path)
         except ModelError as err:
-            msg = str(err)
-            if msg.startswith(self.path + ": "):
-                msg = msg[len(self.path) + 2:]
-            line = self.lines[self.start_stmt] if "initial" in msg and self.start_stmt is not None \
-                else self.last_line
-            raise ParseError(self.path, line, msg) from None
+            raise ParseError(self.path, self.model_error_line(err, row_stmt), err.detail) \
+                from None
+
+    def model_error_line(self, err: ModelError, row_stmt) -> int:
+        """Line of the statement that set the entry `err` points at (indices [a, 0, s, ...])."""
+        A, S = self.sizes["action"], self.sizes["state"]
+
+        def stmt_lines(stmt):                 # statement numbers -> lines (0 where none)
+            stmt = np.asarray(stmt).reshape(A, 1, S)
+            return np.where(stmt >= 0, self.lines[np.maximum(stmt, 0)], 0)
+        lines = {"transition": stmt_lines(row_stmt), "next_state": stmt_lines(row_stmt),
+                 "observation": stmt_lines(self.obs_stmt), "reward": self.reward_lines(),
+                 "discount": self.lines[self.discount_stmt] if self.discount_stmt is not None
+                 else 0,
+                 "initial_belief": self.lines[self.start_stmt] if self.start_stmt is not None
+                 else 0}
+        return model_error_line(err, lines, self.last_line)
 
     def name(self, kind: str, idx: int) -> str:
         names = self.names[kind]
@@ -868,12 +887,7 @@ def _token_offset(body: str, token: str) -> int:
 def read_pomdp(path) -> POMDP:
     """Read a Cassandra .pomdp file into a POMDP (sparse successor lists). Raises ParseError."""
     path = os.fspath(path)
-    try:
-        with open(path, "rb") as fh:
-            data = fh.read()
-    except OSError as err:
-        raise ParseError(path, 0, f"cannot read: {err.strerror or err}") from None
-    return _Cassandra(path, data).parse()
+    return _Cassandra(path, read_bytes(path)).parse()
 
 
 # ---------------------------------------------------------------------------------------------

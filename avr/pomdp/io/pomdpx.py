@@ -29,7 +29,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from avr.pomdp.io.errors import ParseError, is_float as _is_float, float_formatter, format_float
+from avr.pomdp.io.common import (compact_slots, expected_reward, model_error_line, pack_rows,
+                                 parse_floats)
+from avr.pomdp.io.errors import ParseError, float_formatter, format_float
 from avr.pomdp.model import ROW_SUM_TOL, ModelError, MOMDP, POMDP, make_momdp, make_pomdp
 
 # Largest dense factor table we fill (a CPT over all its parents and its variable).
@@ -206,14 +208,8 @@ class _SparseCPT:
         order = np.argsort(row, kind="stable")
         row, col, vals = row[order], col[order], vals[order]
         sums = np.bincount(row, weights=vals, minlength=n_rows)
-        counts = np.bincount(row, minlength=n_rows)
-        k = max(int(counts.max(initial=1)), 1)
-        first = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        rank = np.arange(row.size) - first[row]
-        top = np.zeros((n_rows, k), np.int64)
-        top_p = np.zeros((n_rows, k))
-        top[row, rank] = col
-        top_p[row, rank] = vals
+        top, top_p, _ = pack_rows(row, col, vals, n_rows)
+        top = np.maximum(top, 0)          # padding: value 0 with probability 0
         shape = dims[:-1]
         return (top, top_p, sums.reshape(shape)), touched.reshape(shape)
 
@@ -308,7 +304,7 @@ class _Pomdpx:
                 continue
             line = child.sourceline
             if child.tag == "StateVar":
-                prev, curr = child.get("vnamePrev", ""), child.get("vnameCurr", "")
+                prev, curr = _attr_name(child, "vnamePrev"), _attr_name(child, "vnameCurr")
                 fo = child.get("fullyObs", "false").strip().lower()
                 if fo not in ("true", "false"):
                     raise self.error(line, f"fullyObs={fo!r}, expected true or false")
@@ -318,16 +314,17 @@ class _Pomdpx:
                 register(curr, ("state", var, "curr"), line)
                 self.states.append(var)
             elif child.tag == "ObsVar":
-                var = _Var("obs", self.read_values(child, "o"), line, vname=child.get("vname", ""))
+                var = _Var("obs", self.read_values(child, "o"), line,
+                           vname=_attr_name(child, "vname"))
                 register(var.vname, ("obs", var, ""), line)
                 self.obsvars.append(var)
             elif child.tag == "ActionVar":
                 var = _Var("action", self.read_values(child, "a"), line,
-                           vname=child.get("vname", ""))
+                           vname=_attr_name(child, "vname"))
                 register(var.vname, ("action", var, ""), line)
                 self.actions.append(var)
             elif child.tag == "RewardVar":
-                var = _Var("reward", ("value",), line, vname=child.get("vname", ""))
+                var = _Var("reward", ("value",), line, vname=_attr_name(child, "vname"))
                 register(var.vname, ("reward", var, ""), line)
                 self.rewards.append(var)
             else:
@@ -368,7 +365,7 @@ class _Pomdpx:
             raise self.error(line, f"<{elem.tag}> without <Var>")
         if param is None:
             raise self.error(line, f"<{elem.tag}> without <Parameter>")
-        var_names = _text(var_el).split()
+        var_names = _split_names(_text(var_el), self.refs)
         if len(var_names) != 1:
             raise self.error(var_el.sourceline, f"<Var> must name one variable, got {var_names}")
         vname = var_names[0]
@@ -379,7 +376,7 @@ class _Pomdpx:
                                                 f"{'state' if want == 'state' else want} variable")
         if section == "transition" and ref[2] != "curr":
             raise self.error(var_el.sourceline, f"transition <Var> {vname!r} must be a vnameCurr")
-        parents = _text(par_el).split() if par_el is not None else []
+        parents = _split_names(_text(par_el), self.refs) if par_el is not None else []
         if parents == ["null"]:
             parents = []
         pvars = []
@@ -484,12 +481,10 @@ class _Pomdpx:
 
     def numbers(self, raw: str, elem, count: int, prob: bool) -> np.ndarray:
         toks = raw.split()
-        try:
-            vals = np.array(toks, dtype=np.float64)
-        except ValueError:
-            bad = next(t for t in toks if not _is_float(t))
+        vals, bad = parse_floats(toks)
+        if vals is None:
             line = elem.sourceline + raw[:raw.find(bad)].count("\n")
-            raise self.error(line, f"{bad!r} is not a number") from None
+            raise self.error(line, f"{bad!r} is not a number")
         if vals.size != count:
             raise self.error(elem.sourceline, f"<{elem.tag}> has {vals.size} numbers, expected "
                                               f"{count}")
@@ -651,13 +646,7 @@ class _Pomdpx:
             else:
                 ny = (ny[..., None] + step).reshape(A, S, -1)
                 nx = np.repeat(nx, kf, axis=-1)
-        live = prob > 0
-        k = max(int(live.sum(-1).max(initial=1)), 1)
-        if k < prob.shape[-1]:
-            keep = np.argsort(~live, axis=-1, kind="stable")[..., :k]
-            prob = np.take_along_axis(prob, keep, -1)
-            nx = np.take_along_axis(nx, keep, -1)
-            ny = np.take_along_axis(ny, keep, -1)
+        prob, nx, ny = compact_slots(prob, nx, ny)
         pad = prob <= 0     # padding slots point at (x, y) itself
         nx = np.where(pad, x_all[None, :, None], nx)
         ny = np.where(pad, y_all[None, :, None], ny)
@@ -731,12 +720,9 @@ class _Pomdpx:
                 return self.digit(pv, nx, ny)[..., None]
             cfg = self.config(t, vals)
             r = flat[cfg]                                                     # [A, S, K|1, O|1]
-            if needs_obs:
-                o_next = observation[np.arange(A)[:, None, None], nx * Y + ny]  # [A, S, K, O]
-                r = (np.broadcast_to(r, o_next.shape) * o_next).sum(-1)
-            else:
-                r = r[..., 0]
-            reward = reward + (prob * np.broadcast_to(r, prob.shape)).sum(-1)
+            o_next = (observation[np.arange(A)[:, None, None], nx * Y + ny]    # [A, S, K, O]
+                      if needs_obs else None)
+            reward = reward + expected_reward(r, prob, o_next)
 
         # ---- the model
         x_names = _joint_names([v.names for v in self.xvars]) if self.xvars else ()
@@ -758,29 +744,43 @@ class _Pomdpx:
                 self.discount, action_names=self.action.names, observation_names=obs_names,
                 x_names=x_names, y_names=y_names, source=self.path)
         except ModelError as err:
-            msg = str(err)
-            if msg.startswith(self.path + ": "):
-                msg = msg[len(self.path) + 2:]
-            sec = ("ObsFunction" if msg.startswith("observation") else
-                   "InitialStateBelief" if msg.startswith("initial") else
-                   "RewardFunction" if msg.startswith("reward") else "StateTransitionFunction")
-            elem = self.sections.get(sec, self.root)
-            raise self.error(elem.sourceline, msg) from None
+            def line(tag):
+                return int(self.sections.get(tag, self.root).sourceline or 0)
+            lines = {"observation": line("ObsFunction"), "reward": line("RewardFunction"),
+                     "discount": line("Discount"), "transition": line("StateTransitionFunction")}
+            for name in ("initial_x", "initial_y", "initial_belief"):
+                lines[name] = line("InitialStateBelief")
+            raise self.error(model_error_line(err, lines, line("StateTransitionFunction")),
+                             err.detail) from None
+
+
+def _attr_name(elem, key) -> str:
+    """A variable name attribute, taken whole (SARSOP keeps `vname="reward rover"` as one name);
+    runs of whitespace count as one space."""
+    return " ".join(elem.get(key, "").split())
+
+
+def _split_names(text: str, known) -> list:
+    """Whitespace-separated variable names, where a declared name may itself hold spaces
+    ("reward rover"): at each position the longest run of tokens that is a declared name wins,
+    else the single token."""
+    toks = text.split()
+    out, i = [], 0
+    while i < len(toks):
+        j = len(toks)
+        while j > i + 1 and " ".join(toks[i:j]) not in known:
+            j -= 1
+        out.append(" ".join(toks[i:j]))
+        i = j
+    return out
 
 
 def _row_nonzeros(flat):
     """Non-zeros of each row of [P, n]: (values [P, k] int64, probs [P, k]), k = max row count,
     padding with value 0 and probability 0."""
     rows, cols = np.nonzero(flat)
-    counts = np.bincount(rows, minlength=flat.shape[0])
-    k = max(int(counts.max(initial=1)), 1)
-    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    rank = np.arange(rows.size) - first[rows]
-    top = np.zeros((flat.shape[0], k), dtype=np.int64)
-    top_p = np.zeros((flat.shape[0], k), dtype=np.float64)
-    top[rows, rank] = cols
-    top_p[rows, rank] = flat[rows, cols]
-    return top, top_p
+    top, top_p, _ = pack_rows(rows, cols, np.asarray(flat[rows, cols], np.float64), flat.shape[0])
+    return np.maximum(top, 0), top_p
 
 
 def _joint_names(name_lists) -> tuple:
