@@ -1,0 +1,495 @@
+"""One config system: YAML files validated by pydantic models, with dotted `--set` overrides.
+
+    cfg = load(path, SweepSpec, overrides=["axes.seed=[0, 1]"])     # -> a frozen SweepSpec
+    cfg = validate(data, SolverExperiment, source="spec.yaml: base") # a dict already in memory
+
+Every error is a `ConfigError` whose message names the file, the line where the YAML has one,
+the dotted key and the bad value ("spec.yaml:7: 'model.discount' = 1.5: Input should be less
+than or equal to 1"), raised before anything is jitted. Models are frozen and reject unknown
+keys; numbers are strict (the string "3" is not an int, true is not a number).
+
+Schemas here: the sweep spec (`SweepSpec`), the solver experiment (`SolverExperiment`), and the
+two papers' experiment configs (`VPRConfig` for configs/vpr*.yaml, `AORConfig` for
+configs/aor*.yaml; field for field the dataclasses of experiments/vpr.py and
+experiments/aor_config.py, which tests/test_config.py checks), so that those loaders can be
+swapped for `load(path, VPRConfig)`.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Dict, List, Literal, Optional, Tuple, Type, TypeVar, Union
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+M = TypeVar("M", bound=BaseModel)
+
+
+class ConfigError(ValueError):
+    """A bad configuration: the message names the file (and line), the dotted key and the value."""
+
+
+class Frozen(BaseModel):
+    """Base of every config model: immutable, hashable, unknown keys rejected."""
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# Loading, overrides and error messages.
+
+def _key_lines(text: str) -> Dict[str, int]:
+    """Dotted key -> 1-based line of every mapping key (and list item) in a YAML text."""
+    lines: Dict[str, int] = {}
+
+    def walk(node, prefix):
+        if isinstance(node, yaml.MappingNode):
+            for k, v in node.value:
+                dotted = f"{prefix}.{k.value}" if prefix else str(k.value)
+                lines[dotted] = k.start_mark.line + 1
+                walk(v, dotted)
+        elif isinstance(node, yaml.SequenceNode):
+            for i, v in enumerate(node.value):
+                lines[f"{prefix}.{i}"] = v.start_mark.line + 1
+                walk(v, f"{prefix}.{i}")
+    try:
+        walk(yaml.compose(text), "")
+    except yaml.YAMLError:
+        pass
+    return lines
+
+
+def parse_override(text: str) -> Tuple[List[str], Any]:
+    """"a.b=3" -> (["a", "b"], 3); the value is parsed as YAML ("[1, 2]" is a list)."""
+    if "=" not in text or not text.split("=", 1)[0].strip():
+        raise ConfigError(f"--set {text!r}: expected KEY=VALUE with a dotted key, e.g. "
+                          f"model.discount=0.9")
+    key, raw = text.split("=", 1)
+    try:
+        value = yaml.safe_load(raw)
+    except yaml.YAMLError as err:
+        raise ConfigError(f"--set {text!r}: the value is not valid YAML ({err})") from None
+    return key.strip().split("."), value
+
+
+def apply_overrides(data: dict, overrides=()) -> dict:
+    """A copy of `data` with dotted overrides ("a.b=3") applied; missing sections are created."""
+    data = json.loads(json.dumps(data)) if data else {}
+    for text in overrides:
+        keys, value = parse_override(text)
+        node = data
+        for i, k in enumerate(keys[:-1]):
+            nxt = node.setdefault(k, {})
+            if nxt is None:
+                nxt = node[k] = {}
+            if not isinstance(nxt, dict):
+                raise ConfigError(f"--set {text}: '{'.'.join(keys[:i + 1])}' is not a section "
+                                  f"(it holds {nxt!r})")
+            node = nxt
+        node[keys[-1]] = value
+    return data
+
+
+def read_yaml(path) -> Tuple[dict, Dict[str, int]]:
+    """(mapping, key lines) of a YAML file; ConfigError naming the file and line if it is bad."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: no such config file")
+    text = path.read_text()
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        line = f":{mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{path}{line}: not valid YAML ({getattr(err, 'problem', err)})") from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: the top level must be a mapping, got {type(data).__name__}")
+    return data, _key_lines(text)
+
+
+def _value_at(data, loc):
+    node = data
+    for k in loc:
+        try:
+            node = node[k]
+        except (KeyError, IndexError, TypeError):
+            return None
+    return node
+
+
+def _format(err: ValidationError, data, source: str, lines: Dict[str, int], prefix: str) -> str:
+    msgs = []
+    for e in err.errors():
+        # Union branches add their type name to loc ('list[...]', 'LinspaceAxis'); drop those.
+        loc = [p for p in e["loc"] if isinstance(p, int) or (isinstance(p, str) and not
+                                                           any(c in p for c in "[]()") and
+                                                           not p[:1].isupper())]
+        dotted = ".".join(str(p) for p in loc)
+        full = f"{prefix}.{dotted}" if prefix and dotted else (prefix or dotted or "top level")
+        where = source
+        probe = full
+        while probe and probe not in lines and "." in probe:
+            probe = probe.rsplit(".", 1)[0]
+        if probe in lines:
+            where = f"{source}:{lines[probe]}"
+        value = _value_at(data, loc)
+        shown = f" = {value!r}" if value is not None and e["type"] != "extra_forbidden" else ""
+        msg = e["msg"]
+        if e["type"] == "extra_forbidden":
+            msg = "unknown key"
+        msgs.append(f"{where}: '{full}'{shown}: {msg}")
+    return msgs[0] if len(msgs) == 1 else msgs[0] + f" (and {len(msgs) - 1} more: " + \
+        "; ".join(m.split(": ", 1)[1] for m in msgs[1:]) + ")"
+
+
+def validate(data: dict, model: Type[M], *, source: str = "config",
+             lines: Optional[Dict[str, int]] = None, prefix: str = "") -> M:
+    """`data` (a plain mapping) as a frozen `model`; ConfigError naming source, line, key, value.
+
+    Validation is JSON-strict: a YAML list becomes a tuple, an int is accepted as a float, but a
+    string is never a number and a bool is never an int.
+    """
+    try:
+        return model.model_validate_json(json.dumps(data), strict=True)
+    except ValidationError as err:
+        raise ConfigError(_format(err, data, source, lines or {}, prefix)) from None
+    except (TypeError, ValueError) as err:       # not JSON-serialisable (e.g. a YAML date)
+        raise ConfigError(f"{source}: {err}") from None
+
+
+def load(path, model: Type[M], overrides=()) -> M:
+    """Read YAML `path`, apply dotted `overrides`, validate against `model`."""
+    data, lines = read_yaml(path)
+    data = apply_overrides(data, overrides)
+    return validate(data, model, source=str(path), lines=lines)
+
+
+def to_dict(cfg: BaseModel) -> dict:
+    """Plain JSON-able dict of a config (tuples as lists)."""
+    return json.loads(cfg.model_dump_json())
+
+
+# ---------------------------------------------------------------------------------------------
+# The sweep spec.
+
+class RangeAxis(Frozen):
+    """start, start + step, ... < stop (like numpy.arange; floats allowed)."""
+    start: float
+    stop: float
+    step: float = Field(gt=0)
+
+
+class LinspaceAxis(Frozen):
+    """num values evenly spaced from start to stop inclusive."""
+    start: float
+    stop: float
+    num: int = Field(ge=1)
+
+
+class GeomspaceAxis(Frozen):
+    """num values evenly spaced in log from start to stop inclusive (both > 0)."""
+    geom_start: float = Field(gt=0)
+    geom_stop: float = Field(gt=0)
+    num: int = Field(ge=1)
+
+
+Axis = Union[Tuple[Any, ...], RangeAxis, LinspaceAxis, GeomspaceAxis]
+
+
+class SweepSpec(Frozen):
+    """configs/sweeps/*.yaml: which experiment, its base config, and the axes swept.
+
+    `axes` maps a dotted key of the experiment config (e.g. `model.discount`) to its values; the
+    sweep is their Cartesian product times `seeds`. The experiment says which keys change array
+    shapes (those split the sweep into groups, each compiled once); all others are vmapped.
+    """
+    name: str = ""
+    experiment: Literal["solver", "vpr", "aor"]
+    base: Dict[str, Any] = Field(default_factory=dict)   # the experiment config (validated by it)
+    base_file: str = ""          # or a YAML file holding it (relative to the spec); base overrides
+    axes: Dict[str, Axis] = Field(default_factory=dict)
+    seeds: Union[int, Tuple[int, ...]] = 1    # an int n means seeds 0..n-1
+    chunk_size: int = Field(default=16, ge=1)  # runs per batched call and per checkpoint
+
+    @model_validator(mode="after")
+    def _check(self):
+        if isinstance(self.seeds, int) and self.seeds < 1:
+            raise ValueError(f"seeds must be >= 1, got {self.seeds}")
+        if isinstance(self.seeds, tuple) and not self.seeds:
+            raise ValueError("seeds is an empty list")
+        for key, ax in self.axes.items():
+            if key == "seed":
+                raise ValueError("'seed' is not an axis: use the top-level 'seeds' key")
+            if isinstance(ax, tuple) and not ax:
+                raise ValueError(f"axis '{key}' has no values")
+            if isinstance(ax, RangeAxis) and ax.stop <= ax.start:
+                raise ValueError(f"axis '{key}': range stop {ax.stop} <= start {ax.start}")
+        return self
+
+    def seed_list(self) -> Tuple[int, ...]:
+        return tuple(range(self.seeds)) if isinstance(self.seeds, int) else tuple(self.seeds)
+
+
+# ---------------------------------------------------------------------------------------------
+# The solver experiment: one POMDP (file or generator) under vmappable transformations.
+
+class GeneratorSpec(Frozen):
+    """A problem built in code: `tiger` (params accuracy, listen_cost, penalty, prize) or
+    `rocksample` (params n, k: avr.problems.rocksample, flat form)."""
+    name: Literal["tiger", "rocksample"]
+    params: Dict[str, Union[int, float]] = Field(default_factory=dict)
+
+
+class ModelTransform(Frozen):
+    """Vmapped per-run changes of the model (leaves of one batched call)."""
+    reward_scale: float = 1.0          # R -> scale R + offset
+    reward_offset: float = 0.0
+    discount: Optional[float] = Field(default=None, gt=0.0, lt=1.0)   # None: the file's
+    observation_noise: float = Field(default=0.0, ge=0.0, le=1.0)    # O -> (1-e) O + e / |O|
+
+
+class BatchSolver(Frozen):
+    """Fixed budget of the batched point-based solver (these set shapes and loop counts)."""
+    beliefs: int = Field(default=32, ge=2)
+    iters: int = Field(default=60, ge=1)
+    expansions: int = Field(default=2, ge=0)
+
+
+class Evaluation(Frozen):
+    """Monte-Carlo evaluation of the greedy policy on the (transformed) model."""
+    episodes: int = Field(default=64, ge=1)
+    horizon: int = Field(default=40, ge=1)
+
+
+class SolverExperiment(Frozen):
+    """`experiment: solver`: solve variants of one POMDP in one batched call, simulate them."""
+    problem: str = ""                  # a .pomdp / .pomdpx file (flat, small: dense arrays)
+    generator: Optional[GeneratorSpec] = None
+    model: ModelTransform = ModelTransform()
+    solver: BatchSolver = BatchSolver()
+    eval: Evaluation = Evaluation()
+
+    @model_validator(mode="after")
+    def _one_source(self):
+        if bool(self.problem) == (self.generator is not None):
+            raise ValueError("give exactly one of 'problem' (a file) and 'generator'")
+        return self
+
+
+# ---------------------------------------------------------------------------------------------
+# Paper 1 (configs/vpr*.yaml), mirroring experiments/vpr.py's dataclasses.
+
+class VPRScene(Frozen):
+    num_routes: int = 4
+    route_length: int = 225
+    image_size: int = 32
+    supersample: int = 2
+    view_span: float = 10.0
+    difficulty: float = 1.0
+
+
+class VPRDomains(Frozen):
+    classifier: str = "late_spring"    # season names: avr.vpr.scenes.SEASONS
+    planner: str = "spring"
+    test: str = "early_spring"
+
+
+class VPRClassifier(Frozen):
+    arch: str = "vgg_tiny"
+    width: int = 8
+    dense: int = 64
+    input_size: int = 32
+    batch_norm: bool = True
+    dropout: float = 0.3
+    num_classes: int = 4
+    epochs: int = 10
+    batch_size: int = 64
+    learning_rate: float = 2e-3
+
+
+class VPRObs(Frozen):
+    kind: str = "top1_conf"
+    edges: Tuple[float, ...] = (0.6, 0.9)
+    prior_weight: float = 4.0
+
+
+class VPRTask(Frozen):
+    refine: int = Field(default=1, ge=1)
+    discount: float = Field(default=0.95, gt=0.0, le=1.0)
+
+
+class VPRCosts(Frozen):
+    reward_correct: float = 100.0
+    penalty_wrong: float = 100.0
+    image_cost: float = 5.0
+    move_cost: float = 15.0
+
+
+class VPRSolver(Frozen):
+    timeout: float = Field(default=10.0, gt=0)
+    precision: float = 0.5
+
+
+class VPRMHT(Frozen):
+    hypotheses: int = Field(default=5, ge=1)
+    spread: float = 14.0
+
+
+class VPREval(Frozen):
+    starts: int = 45
+    spacing: int = 5
+    max_steps: int = 10
+    seeds: int = 1
+
+
+class VPRSweep(Frozen):
+    image_cost: Tuple[float, ...] = (0.0, 5.0, 20.0)
+    move_cost: Tuple[float, ...] = (0.0, 15.0, 40.0)
+    workspaces: Tuple[int, ...] = (0,)
+    seeds: int = 1
+    timeout: float = 5.0
+
+
+class VPRNCLT(Frozen):
+    root: str = ""
+    camera: int = 5
+    starts_m: Tuple[float, ...] = (0.0, 700.0, 1400.0)
+    length_m: float = 600.0
+    sessions: Tuple[str, ...] = ("2012-05-26", "2012-05-11", "2012-03-31")
+
+
+class VPRConfig(Frozen):
+    """configs/vpr*.yaml (experiments/vpr.py Config)."""
+    seed: int = 0
+    workspaces: Tuple[int, ...] = (0, 1, 2)
+    scene: VPRScene = VPRScene()
+    domains: VPRDomains = VPRDomains()
+    classifier: VPRClassifier = VPRClassifier()
+    obs: VPRObs = VPRObs()
+    task: VPRTask = VPRTask()
+    costs: VPRCosts = VPRCosts()
+    solver: VPRSolver = VPRSolver()
+    mht: VPRMHT = VPRMHT()
+    eval: VPREval = VPREval()
+    sweep: VPRSweep = VPRSweep()
+    nclt: VPRNCLT = VPRNCLT()
+    plot_episodes: int = 4
+    cache_dir: str = ".cache/vpr"
+
+    @model_validator(mode="after")
+    def _classes(self):
+        if self.classifier.num_classes != self.scene.num_routes:
+            raise ValueError(f"classifier.num_classes ({self.classifier.num_classes}) must equal "
+                             f"scene.num_routes ({self.scene.num_routes})")
+        return self
+
+
+# ---------------------------------------------------------------------------------------------
+# Paper 2 (configs/aor*.yaml), mirroring experiments/aor_config.py's dataclasses.
+
+class AORPerception(Frozen):
+    width: int = 160
+    height: int = 120
+    noise: bool = True
+    tree_branching: int = 8
+    tree_levels: int = 4
+    train_azimuth_step_deg: float = 30.0
+    train_elevations_deg: Tuple[float, ...] = (15.0, 35.0, 55.0, 75.0)
+    keypoint_leaf: float = 0.02
+    normal_radius: float = 0.04
+    fpfh_radius: float = 0.063
+    segment_gate: float = 0.08
+    cluster_radius: float = 0.015
+
+
+class AORViewpoints(Frozen):
+    azimuth_step_deg: float = 30.0
+    elevations_deg: Tuple[float, ...] = (20.0, 45.0, 70.0)
+    radius: float = Field(default=0.6, gt=0)
+    look_height: float = 0.08
+
+
+class AORRobot(Frozen):
+    payload: Literal["none", "hand", "hand+camera"] = "hand+camera"
+    base: Tuple[float, float, float] = (-0.3, 0.0, 0.0)
+
+
+class AORTraining(Frozen):
+    scans: int = Field(default=10, ge=1)
+
+
+class AORObs(Frozen):
+    yaw_bins: int = Field(default=4, ge=1)
+    laplace: float = Field(default=1.0, gt=0)
+
+
+class AORCost(Frozen):
+    wrong_class: float = 4.0
+    orientation_weight: float = 1.0
+    move_fixed: float = 0.05
+    move_per_m: float = 0.5
+
+
+class AORProposed(Frozen):
+    lambda_m: float = Field(default=0.05, ge=0)
+    lambda_e: float = Field(default=0.3, ge=0)
+
+
+class AORSolver(Frozen):
+    timeout: float = Field(default=30.0, gt=0)
+    precision: float = 1e-3
+    discount: float = Field(default=0.99, gt=0, le=1)
+    lookahead: bool = True
+
+
+class AORGreedy(Frozen):
+    beta: float = 2.0
+
+
+class AORRandom(Frozen):
+    stop_belief: float = 0.9
+    max_steps: int = 6
+
+
+class AOREval(Frozen):
+    targets: Tuple[str, ...] = ("mug", "bottle", "handlebottle", "glasses")
+    runs: int = Field(default=5, ge=1)
+    large_runs: int = 0
+    test_scans: int = Field(default=4, ge=1)
+    horizon: int = Field(default=12, ge=1)
+    target_position: Tuple[float, float] = (0.0, 0.0)
+    target_yaw_deg: float = 60.0
+    distractors: Tuple[Tuple[Union[str, float], ...], ...] = ()
+
+
+class AORConfig(Frozen):
+    """configs/aor*.yaml (experiments/aor_config.py Config)."""
+    seed: int = 0
+    cache_dir: str = ".cache/aor"
+    classes: Union[Literal["all"], Tuple[str, ...]] = "all"
+    perception: AORPerception = AORPerception()
+    viewpoints: AORViewpoints = AORViewpoints()
+    robot: AORRobot = AORRobot()
+    training: AORTraining = AORTraining()
+    obs: AORObs = AORObs()
+    cost: AORCost = AORCost()
+    proposed: AORProposed = AORProposed()
+    solver: AORSolver = AORSolver()
+    greedy: AORGreedy = AORGreedy()
+    random: AORRandom = AORRandom()
+    eval: AOREval = AOREval()
+
+    @model_validator(mode="after")
+    def _checks(self):
+        if self.cost.wrong_class <= self.cost.orientation_weight * 3.141592653589793:
+            raise ValueError(f"cost.wrong_class ({self.cost.wrong_class}) must exceed pi * "
+                             f"cost.orientation_weight (the paper's K < K*)")
+        if isinstance(self.classes, tuple):
+            if not self.classes:
+                raise ValueError("classes is an empty list")
+            for t in self.eval.targets:
+                if t not in self.classes:
+                    raise ValueError(f"eval.targets: {t!r} is not among classes")
+        return self
