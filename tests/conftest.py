@@ -7,8 +7,9 @@ import pytest
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 REPO = Path(__file__).resolve().parents[1]
-# The standard problems: $AVR_BENCHMARKS if set, else ../shared/benchmarks next to the checkout
-# (CI clones with shared/ beside it).
+# The standard problems: $AVR_BENCHMARKS if set, else ../shared/benchmarks next to the checkout.
+# Where neither exists (a fresh clone), `benchmarks_dir` falls back to the problem zoo's stand-ins
+# written under the same file names (avr.problems.benchmarks; docs/testing.md).
 BENCHMARKS = Path(os.environ.get("AVR_BENCHMARKS") or REPO.parent / "shared" / "benchmarks")
 
 
@@ -33,8 +34,31 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(skip)
 
 
+class ZooBenchmarks:
+    """A directory of zoo-generated benchmark files, each written the first time it is asked for
+    (`zoo / "RockSample_4_4.pomdp"` -> Path), so a test pays only for the files it reads."""
+
+    def __init__(self, directory: Path):
+        self.directory = directory
+
+    def __truediv__(self, name) -> Path:
+        from avr.problems import write_benchmark
+        return write_benchmark(str(name), self.directory)
+
+    def __fspath__(self) -> str:
+        return str(self.directory)
+
+    def __repr__(self) -> str:
+        return f"ZooBenchmarks({self.directory})"
+
+
+def shared_benchmarks_present() -> bool:
+    return BENCHMARKS.is_dir()
+
+
 @pytest.fixture(scope="session")
-def benchmarks_dir() -> Path:
-    if not BENCHMARKS.is_dir():
-        pytest.skip(f"benchmark problems not found at {BENCHMARKS} (set AVR_BENCHMARKS)")
-    return BENCHMARKS
+def benchmarks_dir(tmp_path_factory):
+    """The shared benchmark files, or the zoo's stand-ins for them (same names) where absent."""
+    if shared_benchmarks_present():
+        return BENCHMARKS
+    return ZooBenchmarks(tmp_path_factory.mktemp("zoo_benchmarks"))
