@@ -284,6 +284,14 @@ def _simulate(model, alphas, policy_path, episodes, horizon, seed, lookahead) ->
         raise CliError(_with_source(str(err), policy_path)) from None
 
 
+def simulate_inputs(model_path: Path, policy_path: Path):
+    """Read and cross-check `avr simulate`'s inputs (no JAX): (model, alphas) or CliError."""
+    model = _load_model(model_path)
+    alphas = _read_policy(policy_path)
+    _check_policy(model, alphas, policy_path)
+    return model, alphas
+
+
 def cmd_simulate(args) -> int:
     if args.episodes < 1:
         raise CliError(f"--episodes must be >= 1, got {args.episodes}")
@@ -298,8 +306,7 @@ def cmd_simulate(args) -> int:
         if len(paths) != 2:
             raise CliError("simulate: give FILE POLICY (or --example NAME POLICY)")
         model_path, policy_path = _existing_file(paths[0]), _existing_file(paths[1])
-    model = _load_model(model_path)
-    alphas = _read_policy(policy_path)
+    model, alphas = simulate_inputs(model_path, policy_path)
     started = time.monotonic()
     result = _simulate(model, alphas, policy_path, args.episodes, args.horizon, args.seed,
                        args.lookahead)
@@ -372,6 +379,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("output", metavar="OUT")
     p.set_defaults(func=cmd_convert)
 
+    from avr.sweep.cli import add_sweep_parser      # `avr sweep` (docs/sweeps.md)
+    add_sweep_parser(sub, CliError)
     return parser
 
 
@@ -392,12 +401,21 @@ def _error(message: str, code: int) -> int:
 def main(argv=None) -> int:
     """Entry point of the `avr` console script. Returns the exit status."""
     parser = build_parser()
-    try:
+
+    def run():
         args = parser.parse_args(argv)
         if args.command is None:
             parser.print_help()
             return EXIT_USAGE
         return int(args.func(args) or 0)
+    return guarded(run)
+
+
+def guarded(call) -> int:
+    """Run call() at the command's error boundary: its int result, or an exit status with one
+    `avr: error:` line on stderr (2 for bad input, 1 for a bug). main() and the fuzzer use it."""
+    try:
+        return int(call() or 0)
     except SystemExit as stop:            # --help / --version
         return int(stop.code or 0) if isinstance(stop.code, int) else 0
     except CliError as err:

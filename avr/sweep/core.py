@@ -37,6 +37,8 @@ from avr.config import (ConfigError, GeomspaceAxis, LinspaceAxis, RangeAxis, Swe
                         apply_overrides, read_yaml, to_dict, validate)
 
 MANIFEST_VERSION = 1
+# Seconds to sleep after each chunk (tests/test_sweep.py kills a sweep between chunks).
+_CHUNK_DELAY = float(os.environ.get("AVR_SWEEP_CHUNK_DELAY", "0") or 0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -365,6 +367,8 @@ def run_sweep(plan: Plan, out, *, resume: bool = False, progress: bool = True,
             manifest["chunks"] = entries
             _atomic_write(out / "manifest.json", json.dumps(manifest, indent=1).encode())
         info["computed"].append(c.chunk_id)
+        if _CHUNK_DELAY:                    # tests: widen the window for a kill between chunks
+            time.sleep(_CHUNK_DELAY)
         info["seconds"][c.chunk_id] = dt
         if bar is not None:
             bar.update(len(c.run_ids))
