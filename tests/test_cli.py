@@ -220,10 +220,59 @@ def test_malformed_policies_give_file_line_errors(io, capsys, tiger_file, tmp_pa
     assert out == ""
 
 
+def test_format_by_content_not_extension(io, capsys, tiger_file, tmp_path):
+    """SARSOP picks its parser by content: a Cassandra file named .txt or .pomdpx and a POMDPX
+    document named .pomdp load; content that is neither is one line naming the file."""
+    from avr.pomdp.model import dense_transition, to_flat
+    reference = to_flat(io.load_model(str(tiger_file)))
+    as_txt = tmp_path / "tiger.txt"
+    as_txt.write_text(TINY_TIGER)
+    as_pomdpx = tmp_path / "cassandra.pomdpx"
+    as_pomdpx.write_text(TINY_TIGER)
+    real_pomdpx = tmp_path / "real.pomdpx"
+    assert run_main(capsys, "convert", tiger_file, real_pomdpx)[0] == 0
+    xml_as_pomdp = tmp_path / "xml.pomdp"
+    xml_as_pomdp.write_bytes(real_pomdpx.read_bytes())
+    for path in (as_txt, as_pomdpx, xml_as_pomdp):
+        out = tmp_path / f"{path.stem}_out.pomdp"
+        code, _, err = run_main(capsys, "convert", path, out)
+        assert code == 0, err
+        model = to_flat(io.load_model(str(out)))
+        np.testing.assert_allclose(dense_transition(model), dense_transition(reference), atol=1e-6)
+        np.testing.assert_allclose(model.reward, reference.reward, atol=1e-5)
+    assert io.model_format(str(xml_as_pomdp)) == ".pomdpx"
+    assert io.model_format(str(as_pomdpx)) == ".pomdp"
+    junk = tmp_path / "junk.pomdp"
+    junk.write_text("hello world\n")
+    assert_one_line_error(*run_main(capsys, "solve", junk)[::2], f"{junk}:1:",
+                          "unknown model format")
+
+
+def test_comment_only_and_empty_files_name_the_file(io, capsys, tmp_path):
+    for name, text in (("comment.pomdp", "#" * 40), ("comments.pomdp", "# a\n#b\n\n"),
+                       ("empty.pomdpx", "")):
+        path = tmp_path / name
+        path.write_text(text)
+        code, _, err = run_main(capsys, "convert", path, tmp_path / "o.pomdpx")
+        assert_one_line_error(code, err, f"{path}:1:", "no statements")
+        assert "internal error" not in err
+
+
+def test_discount_one_refusal_names_file_and_line(io, capsys, tmp_path):
+    path = tmp_path / "undiscounted.pomdp"
+    path.write_text(TINY_TIGER.replace("discount: 0.95", "discount: 1.0"))
+    code, out, err = run_main(capsys, "solve", path, "--json", "--timeout", "5")
+    assert_one_line_error(code, err, f"{path}:1:", "discount")
+    assert out == ""
+
+
+def test_unwritable_output_is_one_line(io, capsys, tiger_file, tmp_path):
+    target = tmp_path / "no" / "such" / "dir.pomdpx"
+    assert_one_line_error(*run_main(capsys, "convert", tiger_file, target)[::2], str(target),
+                          "cannot write")
+
+
 def test_wrong_extension_and_missing_files(io, capsys, tiger_file, tmp_path):
-    wrong = tmp_path / "tiger.txt"
-    wrong.write_text(TINY_TIGER)
-    assert_one_line_error(*run_main(capsys, "solve", wrong)[::2], str(wrong), "'.txt'")
     assert_one_line_error(*run_main(capsys, "convert", tiger_file, tmp_path / "o.yaml")[::2],
                           "o.yaml", "'.yaml'")
     assert not (tmp_path / "o.yaml").exists()
@@ -266,6 +315,20 @@ def test_readme_command_json_contract_and_policy(solver, io, capsys, tmp_path):
     assert sim["ci_low"] < sim["mean"] < sim["ci_high"]
     se = (sim["ci_high"] - sim["mean"]) / 1.96
     assert result["lower"] - 0.12 - 4 * se < sim["mean"] < result["upper"] + 4 * se
+
+
+def test_issue_example_reward_over_observation_solves_to_50(solver, io, capsys, tmp_path):
+    """T uniform, O identity, `R: * : * : * : 1 10`, discount 0.9: every step pays 5 in
+    expectation, so the value is 5 / (1 - 0.9) = 50 (the first-slot reward bug gave 0 / 0)."""
+    path = tmp_path / "route.pomdp"
+    path.write_text("discount: 0.9\nvalues: reward\nstates: 2\nactions: 1\nobservations: 2\n"
+                    "T: 0\nuniform\nO: 0\nidentity\nR: * : * : * : 1  10\n")
+    code, out, err = run_main(capsys, "solve", path, "--json", "--timeout", "60")
+    assert code == 0, err
+    result = last_json(out)
+    assert set(result) == SOLVE_KEYS
+    assert result["lower"] == pytest.approx(50.0, abs=1e-3)
+    assert result["upper"] == pytest.approx(50.0, abs=1e-3)
 
 
 def test_simulate_hand_written_policy_closed_form(io, capsys, tiger_file, tmp_path):

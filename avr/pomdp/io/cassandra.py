@@ -26,8 +26,8 @@ import re
 
 import numpy as np
 
-from avr.pomdp.io.common import (expected_reward, model_error_line, pack_rows, parse_floats,
-                                 read_bytes)
+from avr.pomdp.io.common import (check_reward_range, expected_reward, model_error_line, pack_rows,
+                                 parse_floats, read_bytes)
 from avr.pomdp.io.errors import ParseError, float_formatter, format_float
 from avr.pomdp.model import ROW_SUM_TOL, ModelError, POMDP, make_pomdp, to_flat
 
@@ -844,9 +844,10 @@ class _Cassandra:
             raise self.error(stmt, f"O: row for {where} sums to {osum[r]:.6g}, not 1")
         obs = np.where(osum.reshape(A, S, 1) > 0, obs / np.maximum(osum, 1e-300).reshape(A, S, 1),
                        obs)
-        reward = self.rewards(next_state, next_prob, obs)
         b0 = self.start if self.start is not None else np.full(S, 1.0 / S)
         try:
+            reward = self.rewards(next_state, next_prob, obs)
+            check_reward_range(reward, index_prefix=(0,))
             return make_pomdp(
                 next_state=next_state, next_prob=next_prob, observation=obs, reward=reward,
                 discount=self.discount, initial_belief=b0,

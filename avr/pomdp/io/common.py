@@ -150,3 +150,21 @@ def discount_line(path) -> int:
     text = re.sub(rb"#[^\n]*", b"", data) if not data.lstrip().startswith(b"<") else data
     m = (_DISCOUNT_TAG if data.lstrip().startswith(b"<") else _DISCOUNT_LINE).search(text)
     return text[:m.start()].count(b"\n") + 1 if m else 0
+
+
+# Largest magnitude a float32 model array holds (rewards are stored as float32).
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def check_reward_range(reward: np.ndarray, index_prefix=()) -> None:
+    """Raise ModelError(array="reward") at the first expected reward that is not finite or does
+    not fit float32 (it would become inf in the model). reward [A, S] (or [A, X, Y])."""
+    from avr.pomdp.model import ModelError
+    bad = ~(np.abs(reward) <= FLOAT32_MAX)
+    if bad.any():
+        idx = tuple(int(i) for i in np.argwhere(bad)[0])
+        full = idx[:1] + tuple(index_prefix) + idx[1:]
+        raise ModelError(f"reward: expected reward {float(reward[idx])!r} at action {idx[0]}, "
+                         f"state {idx[1:] if len(idx) > 2 else idx[1]} does not fit float32 "
+                         f"(|r| <= {FLOAT32_MAX:.4g})", array="reward", index=full,
+                         value=float(reward[idx]))

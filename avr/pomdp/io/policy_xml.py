@@ -18,6 +18,7 @@ import os
 
 import numpy as np
 
+from avr.pomdp.io.common import FLOAT32_MAX
 from avr.pomdp.io.errors import ParseError, is_float as _is_float, float_formatter
 from avr.pomdp.model import AlphaVectors, MOMDP, POMDP
 
@@ -98,6 +99,10 @@ def read_policy(path) -> AlphaVectors:
                 row[i] = float(toks[1])
         if not np.isfinite(row).all():
             raise ParseError(path, vec.sourceline, "vector holds a non-finite value")
+        if (np.abs(row) > FLOAT32_MAX).any():
+            big = float(row[np.argmax(np.abs(row))])
+            raise ParseError(path, vec.sourceline, f"value {big!r} does not fit float32 "
+                                                   f"(|v| <= {FLOAT32_MAX:.4g})")
         values.append(row)
         actions.append(a)
         xs.append(x)

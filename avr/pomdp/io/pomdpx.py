@@ -29,8 +29,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from avr.pomdp.io.common import (compact_slots, expected_reward, model_error_line, pack_rows,
-                                 parse_floats)
+from avr.pomdp.io.common import (check_reward_range, compact_slots, expected_reward,
+                                 model_error_line, pack_rows, parse_floats)
 from avr.pomdp.io.errors import ParseError, float_formatter, format_float
 from avr.pomdp.model import ROW_SUM_TOL, ModelError, MOMDP, POMDP, make_momdp, make_pomdp
 
@@ -729,6 +729,7 @@ class _Pomdpx:
         y_names = _joint_names([v.names for v in self.yvars]) if self.yvars else ()
         K = prob.shape[-1]
         try:
+            check_reward_range(reward)
             if not self.xvars:
                 return make_pomdp(
                     next_state=ny, next_prob=prob, observation=observation, reward=reward,
