@@ -307,6 +307,9 @@ class VPRClassifier(Frozen):
     epochs: int = 10
     batch_size: int = 64
     learning_rate: float = 2e-3
+    weight_decay: float = 1e-4
+    augment_shift: int = 3
+    augment_brightness: float = 0.25
 
 
 class VPRObs(Frozen):
@@ -318,6 +321,7 @@ class VPRObs(Frozen):
 class VPRTask(Frozen):
     refine: int = Field(default=1, ge=1)
     discount: float = Field(default=0.95, gt=0.0, le=1.0)
+    horizon: int = Field(default=0, ge=0)
 
 
 class VPRCosts(Frozen):
@@ -377,6 +381,8 @@ class VPRConfig(Frozen):
     nclt: VPRNCLT = VPRNCLT()
     plot_episodes: int = 4
     cache_dir: str = ".cache/vpr"
+    # {name: {"section.key": value}}: planner variants re-solved on the same CNN and tests
+    ablations: Dict[str, Dict[str, Any]] = Field(default_factory=dict)
 
     @model_validator(mode="after")
     def _classes(self):
@@ -402,6 +408,7 @@ class AORPerception(Frozen):
     fpfh_radius: float = 0.063
     segment_gate: float = 0.08
     cluster_radius: float = 0.015
+    instance_jitter: float = Field(default=0.0, ge=0.0, lt=0.4)
 
 
 class AORViewpoints(Frozen):
@@ -444,6 +451,22 @@ class AORSolver(Frozen):
     lookahead: bool = True
 
 
+class AORNvp(Frozen):
+    measurement_cost: float = Field(default=1.0, gt=0)
+    wrong_cost: float = Field(default=12.0, gt=0)
+    timeout: float = Field(default=120.0, gt=0)
+
+
+class AORTune(Frozen):
+    seeds: Tuple[int, ...] = (101, 102)
+    runs: int = 10
+    lambda_scales: Tuple[float, ...] = (0.5, 1.0, 2.0)
+
+
+class AORPareto(Frozen):
+    scan_costs: Tuple[float, ...] = (0.1, 0.3)
+
+
 class AORGreedy(Frozen):
     beta: float = 2.0
 
@@ -461,6 +484,13 @@ class AOREval(Frozen):
     horizon: int = Field(default=12, ge=1)
     target_position: Tuple[float, float] = (0.0, 0.0)
     target_yaw_deg: float = 60.0
+    seeds: Tuple[int, ...] = (1, 2, 3)
+    random_yaw: bool = False
+    yaw_grid_margin_deg: float = Field(default=5.0, ge=0, lt=15)
+    overview_azimuths_deg: Tuple[float, ...] = (180.0, 60.0, 300.0)
+    overview_elevation_deg: float = 65.0
+    overview_radius: float = Field(default=0.9, gt=0)
+    plan_grid_m: float = Field(default=0.05, gt=0)
     distractors: Tuple[Tuple[Union[str, float], ...], ...] = ()
 
 
@@ -477,6 +507,9 @@ class AORConfig(Frozen):
     cost: AORCost = AORCost()
     proposed: AORProposed = AORProposed()
     solver: AORSolver = AORSolver()
+    nvp: AORNvp = AORNvp()
+    tune: AORTune = AORTune()
+    pareto: AORPareto = AORPareto()
     greedy: AORGreedy = AORGreedy()
     random: AORRandom = AORRandom()
     eval: AOREval = AOREval()
@@ -492,4 +525,8 @@ class AORConfig(Frozen):
             for t in self.eval.targets:
                 if t not in self.classes:
                     raise ValueError(f"eval.targets: {t!r} is not among classes")
+        overlap = set(self.eval.seeds) & set(self.tune.seeds)
+        if overlap:
+            raise ValueError(f"tune.seeds and eval.seeds share {sorted(overlap)}: lambda must be "
+                             f"chosen on held-out seeds")
         return self

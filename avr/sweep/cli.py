@@ -54,8 +54,9 @@ def cmd_sweep(args) -> int:
         if not 0 <= args.process_id < args.num_processes:
             raise CliError(f"sweep: --process-id {args.process_id} not in [0, "
                            f"{args.num_processes})")
-        if jax.default_backend() == "cpu" or not jax.devices("gpu"):
-            jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        # CPU cross-process collectives (the gather of each chunk); GPUs use NCCL regardless.
+        # Nothing may touch the backend before initialize().
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
         jax.distributed.initialize(coordinator_address=args.coordinator,
                                    num_processes=args.num_processes, process_id=args.process_id)
     try:

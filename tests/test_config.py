@@ -1,0 +1,98 @@
+"""avr.config: pydantic schemas, dotted overrides, and errors that name file, line, key, value.
+The VPR / AOR schemas are checked field for field against the experiments' dataclasses and on
+every shipped config file (both loaders must read the same values)."""
+import dataclasses
+from pathlib import Path
+
+import pytest
+
+from avr import config as C
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _fields_match(dc_cls, model, where):
+    dc = {f.name: f for f in dataclasses.fields(dc_cls)}
+    assert set(dc) == set(model.model_fields), f"{where}: {set(dc) ^ set(model.model_fields)}"
+    for name, f in dc.items():
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        mine = model.model_fields[name].get_default(call_default_factory=True)
+        if dataclasses.is_dataclass(default):
+            _fields_match(type(default), type(mine), f"{where}.{name}")
+        else:
+            assert mine == default, f"{where}.{name}: {mine!r} != {default!r}"
+
+
+def test_vpr_and_aor_schemas_mirror_the_experiment_dataclasses():
+    from experiments import aor_config, vpr
+    _fields_match(vpr.Config, C.VPRConfig, "vpr")
+    _fields_match(aor_config.Config, C.AORConfig, "aor")
+
+
+def _as_plain(v):
+    if dataclasses.is_dataclass(v):
+        return {f.name: _as_plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+    if isinstance(v, (list, tuple)):
+        return [_as_plain(x) for x in v]
+    return v
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in (REPO / "configs").glob("*.yaml")))
+def test_shipped_configs_load_to_the_same_values(name):
+    from experiments import aor_config, vpr
+    path = REPO / "configs" / name
+    if name.startswith("vpr"):
+        old, new = vpr.load_config(path), C.load(path, C.VPRConfig)
+    else:
+        old, new = aor_config.load_config(path), C.load(path, C.AORConfig)
+    assert C.to_dict(new) == _as_plain(old)
+
+
+def test_errors_name_file_line_key_and_value(tmp_path):
+    path = tmp_path / "vpr.yaml"
+    path.write_text("seed: 0\ncosts:\n  image_cost: five\n  move_cost: 2\n")
+    with pytest.raises(C.ConfigError) as err:
+        C.load(path, C.VPRConfig)
+    assert str(err.value).startswith(f"{path}:3: 'costs.image_cost' = 'five': ")
+    path.write_text("seed: 0\ntask:\n  refine: 1\n  discont: 0.9\n")
+    with pytest.raises(C.ConfigError, match=r"vpr.yaml:4: 'task.discont': unknown key"):
+        C.load(path, C.VPRConfig)
+    path.write_text("seed: 0\neval:\n  seeds: true\n")            # a bool is not an int
+    with pytest.raises(C.ConfigError, match=r":3: 'eval.seeds' = True"):
+        C.load(path, C.VPRConfig)
+    path.write_text("seed: [0\n")
+    with pytest.raises(C.ConfigError, match=r"vpr.yaml:\d+: not valid YAML"):
+        C.load(path, C.VPRConfig)
+    with pytest.raises(C.ConfigError, match=r"no such config file"):
+        C.load(tmp_path / "missing.yaml", C.VPRConfig)
+
+
+def test_overrides_and_cross_field_checks(tmp_path):
+    path = REPO / "configs" / "aor_small.yaml"
+    cfg = C.load(path, C.AORConfig, ["proposed.lambda_m=0.5", "robot.base=[0.1, 0.2, 0.0]"])
+    assert cfg.proposed.lambda_m == 0.5 and cfg.robot.base == (0.1, 0.2, 0.0)
+    with pytest.raises(C.ConfigError, match=r"'proposed.lambda_e' = -1"):
+        C.load(path, C.AORConfig, ["proposed.lambda_e=-1"])
+    with pytest.raises(C.ConfigError, match=r"wrong_class"):
+        C.load(path, C.AORConfig, ["cost.wrong_class=1.0"])
+    with pytest.raises(C.ConfigError, match=r"expected KEY=VALUE"):
+        C.apply_overrides({}, ["novalue"])
+    with pytest.raises(C.ConfigError, match=r"'seed' is not a section"):
+        C.apply_overrides({"seed": 0}, ["seed.x=1"])
+    with pytest.raises(C.ConfigError, match=r"num_classes"):
+        C.load(REPO / "configs" / "vpr_small.yaml", C.VPRConfig, ["scene.num_routes=5"])
+    # frozen and hashable
+    with pytest.raises(Exception):
+        cfg.seed = 3
+    assert hash(cfg) == hash(C.load(path, C.AORConfig, ["proposed.lambda_m=0.5",
+                                                        "robot.base=[0.1, 0.2, 0.0]"]))
+
+
+def test_solver_experiment_needs_one_source():
+    with pytest.raises(C.ConfigError, match="exactly one of 'problem'"):
+        C.validate({}, C.SolverExperiment, source="x.yaml")
+    with pytest.raises(C.ConfigError, match="exactly one of 'problem'"):
+        C.validate({"problem": "a.pomdp", "generator": {"name": "tiger"}}, C.SolverExperiment)
+    cfg = C.validate({"generator": {"name": "tiger", "params": {"accuracy": 0.7}}},
+                     C.SolverExperiment)
+    assert cfg.generator.params == {"accuracy": 0.7} and cfg.model.discount is None
