@@ -9,6 +9,7 @@ perception:
   tree_branching: 8
   tree_levels: 3
   train_azimuth_step_deg: 30.0
+  instance_jitter: 0.05             # test objects are instances: +-5 % scale (1 sigma)
   train_elevations_deg: [20.0, 45.0, 70.0]
 viewpoints:
   azimuth_step_deg: 30.0
@@ -36,6 +37,19 @@ solver:
   precision: 0.001
   discount: 0.99
   lookahead: true
+nvp:
+  # Atanasov et al.: 1 + great-circle distance (m) per scan, a flat loss for any wrong
+  # hypothesis, best-alpha action of a long solve (docs/aor.md: why 12).
+  measurement_cost: 1.0
+  wrong_cost: 12.0
+  timeout: 90.0
+tune:
+  # lambda (both weights times a scale) chosen on these held-out seeds and initial viewpoints.
+  seeds: [101, 102]
+  runs: 10
+  lambda_scales: [0.5, 1.0, 2.0]
+pareto:
+  scan_costs: [0.1, 0.3]
 greedy:
   beta: 2.0
 random:
@@ -43,7 +57,9 @@ random:
   max_steps: 6
 eval:
   targets: [mug, bottle, handlebottle, glasses]
-  runs: 5
+  runs: 10                     # per target and seed
+  seeds: [1, 2, 3]
+  random_yaw: true              # target yaw off the 30-degree grid, drawn per seed
   test_scans: 3
   horizon: 10
   target_position: [0.0, 0.0]

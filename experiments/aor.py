@@ -36,7 +36,7 @@ import numpy as np
 from avr.aor.cache import json_default
 from experiments.aor_config import Config, ConfigError, load_config
 
-METHODS = ("proposed", "nvp", "greedy", "random", "static")
+METHODS = ("proposed", "nvp", "nvp_lambda0", "nvp_matched", "greedy", "random", "static")
 METRICS = ("belief", "steps", "torque", "accuracy", "e_loc_cm", "e_ori_deg")
 # Modules of the planning side whose source enters the cache keys of stages 3-5.
 _PLANNING_MODULES = ("avr/aor/task.py", "avr/pomdp/solver.py",
@@ -264,30 +264,119 @@ def robot_table(cfg: Config, base_xy) -> dict:
     return out
 
 
-def test_scans(cfg: Config, rec, om, scene_spec, obj_index: int, views, progress: bool) -> dict:
-    """Stage 4: M fresh noisy scans of the whole scene from each reachable viewpoint of the
-    object `obj_index`: observation id, segment centroid, seen flag. views [Vr] grid indices."""
-    from avr.aor import objects, recognition
-    scene = objects.make_scene([(c, x, y, np.radians(yaw)) for c, x, y, yaw in scene_spec])
-    obj = scene.objects[obj_index]
-    grid = planning_grid(cfg)
-    poses = grid.poses((obj.x, obj.y))[views]
+# ---------------------------------------------------------------------------------------------
+# Scenes as tested: jittered instances, off-grid yaws, positions estimated from an overview scan
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SceneInstance:
+    """One evaluation (or tuning) scene under one seed."""
+    seed: int
+    index: int                   # scene index (one scene per target class)
+    scene: object                # objects.Scene: the jittered instances at their true poses
+    spec: tuple                  # ((class, x, y, yaw_deg), ...) true placements, target first
+    estimate: np.ndarray         # [N, 2] estimated position of each object (overview scan)
+
+
+def scenes(cfg: Config) -> list:
+    """One scene per target class: [(class, x, y, yaw_deg), ...], the target first (yaw as
+    configured; `scene_instance` draws the off-grid yaw of a seed)."""
+    tx, ty = cfg.eval.target_position
+    return [[(t, float(tx), float(ty), float(cfg.eval.target_yaw_deg))]
+            + [(d[0], float(d[1]), float(d[2]), float(d[3])) for d in cfg.eval.distractors]
+            for t in cfg.eval.targets]
+
+
+def draw_yaw_deg(rng, margin_deg: float) -> float:
+    """A yaw uniform on [0, 360) that is at least margin_deg from every multiple of 30 degrees
+    (the hypothesis grid)."""
+    from avr.aor import objects
+    step = float(objects.YAW_STEP_DEG)
+    k = int(rng.integers(0, int(round(360.0 / step))))
+    return float((k * step + rng.uniform(margin_deg, step - margin_deg)) % 360.0)
+
+
+def overview_poses(cfg: Config) -> np.ndarray:
+    """Camera poses [S, 4, 4] of the overview scans, on the sphere about the table centre."""
+    from avr.aor import sensor
+    e = cfg.eval
+    return np.stack([sensor.viewpoint_pose(np.radians(az), np.radians(e.overview_elevation_deg),
+                                           e.overview_radius, (0.0, 0.0, 0.0))
+                     for az in e.overview_azimuths_deg])
+
+
+def scene_instance(cfg: Config, spec, seed: int, index: int) -> SceneInstance:
+    """The scene of `spec` under `seed`: the target's yaw drawn off the hypothesis grid (when
+    eval.random_yaw), every object one jittered instance (perception.instance_jitter, fixed for
+    all scans of this seed), object positions estimated from the overview scans: the mean of the
+    segment centroids (each view's centroid leans towards its camera; views from several sides
+    cancel most of it)."""
+    from avr.aor import features, objects
+    rng = np.random.default_rng([seed, 31, index])
+    spec = [tuple(o) for o in spec]
+    if cfg.eval.random_yaw:
+        c, x, y, _ = spec[0]
+        spec[0] = (c, x, y, draw_yaw_deg(rng, cfg.eval.yaw_grid_margin_deg))
+    scene = objects.make_scene([(c, x, y, np.radians(yaw)) for c, x, y, yaw in spec])
+    scene = features.jitter_scene(scene, cfg.perception.instance_jitter, rng)
+    settings = dataclasses.replace(perception_settings(cfg), instance_jitter=0.0)
+    found = [features.locate_objects(scene, pose, settings, rng) for pose in overview_poses(cfg)]
+    gate = cfg.perception.segment_gate
+    estimate = np.zeros((len(spec), 2))
+    for i, (c, x, y, _) in enumerate(spec):
+        # Which segment of the first overview is object i (scoring identity only: the nearest to
+        # its true position); the other overviews' segments are matched to that segment, and the
+        # planner and test scans use the mean, never (x, y).
+        anchor = None
+        picks = []
+        for k, f in enumerate(found):
+            ref = np.array([x, y]) if anchor is None else anchor
+            gaps = np.hypot(f[:, 0] - ref[0], f[:, 1] - ref[1]) if len(f) else np.array([np.inf])
+            if gaps.min() <= gate:
+                picks.append(f[int(np.argmin(gaps))])
+                anchor = picks[0]
+        if not picks:
+            raise ConfigError(f"seed {seed}, scene {index}: no overview scan (eval.overview_*) "
+                              f"finds a segment within perception.segment_gate of {c} at ({x}, {y})")
+        estimate[i] = np.mean(picks, 0)
+    return SceneInstance(seed, index, scene, tuple(spec), estimate)
+
+
+def plan_key(cfg: Config, xy) -> tuple:
+    """The planning position of an object estimated at xy: xy snapped to eval.plan_grid_m."""
+    g = cfg.eval.plan_grid_m
+    return tuple(round(float(np.round(v / g) * g), 6) + 0.0 for v in xy)   # + 0.0: no -0.0
+
+
+def scene_digest(scene) -> list:
+    return [[po.class_idx, po.x, po.y, po.yaw, po.radial_scale, po.height_scale]
+            for po in scene.objects]
+
+
+def test_scans(cfg: Config, rec, om, inst: SceneInstance, obj_index: int, views,
+               progress: bool) -> dict:
+    """Stage 4: M fresh noisy scans of the whole scene instance from each viewpoint `views`
+    [Vr] (grid indices) of the hemisphere about the object's *estimated* position, the object's
+    segment picked by that estimate: observation id, segment centroid, seen flag."""
+    from avr.aor import features, viewgrid
+    est = inst.estimate[obj_index]
+    poses = planning_grid(cfg).poses(tuple(est))[views]
     m = cfg.eval.test_scans
+    settings = dataclasses.replace(rec.settings, instance_jitter=0.0)   # the instance is fixed
 
     def compute():
         bar = None
         if progress:
             from tqdm import tqdm
-            bar = tqdm(total=len(views) * m, desc=f"test scans {obj.name}", mininterval=2.0,
-                       file=sys.stderr)
+            bar = tqdm(total=len(views) * m, desc=f"test scans seed {inst.seed} scene {inst.index} "
+                       f"object {obj_index}", mininterval=5.0, file=sys.stderr)
         obs = np.zeros((len(views), m), np.int64)
         cent = np.zeros((len(views), m, 3))
         seen = np.zeros((len(views), m), bool)
         for i, pose in enumerate(poses):
-            az = recognition.camera_azimuth(pose[:3, 3], (obj.x, obj.y))
+            az = viewgrid.camera_azimuth(pose[:3, 3], est)
             for j in range(m):
-                rng = np.random.default_rng([cfg.seed, 77, obj_index, int(views[i]), j])
-                ob = rec.observe(scene, pose, (obj.x, obj.y), rng)
+                rng = np.random.default_rng([inst.seed, 77, inst.index, obj_index, int(views[i]), j])
+                ob = features.observe(inst.scene, pose, est, settings, rng)
                 c, yaw = rec.classify(ob, az)
                 obs[i, j] = int(om.observation(c, yaw))
                 seen[i, j] = ob.seen
@@ -298,15 +387,18 @@ def test_scans(cfg: Config, rec, om, scene_spec, obj_index: int, views, progress
             bar.close()
         return dict(obs=obs, centroid=cent, seen=seen)
 
-    inputs = dict(scene=[list(s) for s in scene_spec], obj=obj_index, views=np.asarray(views),
-                  m=m, seed=cfg.seed, settings=perception_settings(cfg),
+    inputs = dict(scene=scene_digest(inst.scene), obj=obj_index, est=est, views=np.asarray(views),
+                  m=m, seed=inst.seed, index=inst.index, settings=settings,
+                  grid=planning_grid(cfg),
                   tree=float(rec.vp_tree.tree.centroids.sum()), docs=rec.vp_tree.num_docs,
                   layout=[om.layout.offset, om.layout.size, om.layout.yaw_bins])
+    from avr.aor.cache import PERCEPTION_MODULES
     return cached_npz(cfg.cache_dir, "testscans", inputs, compute,
-                      modules=tuple(f"avr/aor/{n}.py" for n in ("objects", "sensor", "segmentation",
-                                                               "fpfh", "vocab_tree", "recognition",
-                                                               "obsmodel")))
+                      modules=tuple(f"avr/aor/{n}.py" for n in PERCEPTION_MODULES + ("obsmodel",)))
 
+
+# ---------------------------------------------------------------------------------------------
+# Planners
 
 @dataclasses.dataclass(frozen=True)
 class PlanningModel:
@@ -319,9 +411,11 @@ class PlanningModel:
     j_e: np.ndarray          # [Vr]
     offset: np.ndarray       # [Vr, H, 3]
     yaw_period: np.ndarray   # [K]
+    positions: np.ndarray = None   # [Vr, 3] sensor positions (table frame)
+    centre: np.ndarray = None      # [3] hemisphere centre
 
 
-def planning_model(cfg: Config, om, table: dict) -> PlanningModel:
+def planning_model(cfg: Config, om, table: dict, key=None) -> PlanningModel:
     from avr.aor import objects, task
     views = np.flatnonzero(table["reachable"])
     periods = [objects.catalogue()[c].yaw_period for c in om.class_ids]
@@ -329,55 +423,111 @@ def planning_model(cfg: Config, om, table: dict) -> PlanningModel:
                                   cfg.cost.wrong_class, cfg.cost.orientation_weight)
     dist = task.viewpoint_distances(table["positions"][views])
     move = cfg.cost.move_fixed + cfg.cost.move_per_m * dist
+    centre = planning_grid(cfg).centre(key if key is not None else (0.0, 0.0))
     return PlanningModel(views=views, obs_prob=om.obs_prob[views], move_cost=move,
                          decision=decision, j_m=table["j_m"][views], j_e=table["j_e"][views],
-                         offset=om.offset[views], yaw_period=task.periods_array(periods))
+                         offset=om.offset[views], yaw_period=task.periods_array(periods),
+                         positions=table["positions"][views], centre=centre)
 
 
-def view_cost(cfg: Config, pm: PlanningModel, method: str) -> np.ndarray:
+def view_cost(cfg: Config, pm: PlanningModel, method: str, lambda_scale: float = 1.0) -> np.ndarray:
+    """lambda1 J_M / mean J_M + lambda2 J_E / mean J_E per viewpoint for `proposed` (both weights
+    times lambda_scale), 0 for the NVP variants."""
     from avr.aor import task
-    lam_m, lam_e = (cfg.proposed.lambda_m, cfg.proposed.lambda_e) if method == "proposed" else (0.0, 0.0)
+    lam_m, lam_e = ((cfg.proposed.lambda_m * lambda_scale, cfg.proposed.lambda_e * lambda_scale)
+                    if method == "proposed" else (0.0, 0.0))
     return task.view_costs(pm.j_m, pm.j_e, lam_m, lam_e, float(np.mean(pm.j_m)),
                            float(np.mean(pm.j_e)))
 
 
-def solve_planner(cfg: Config, pm: PlanningModel, method: str, tag: str) -> tuple:
-    """Stage 5: solve the MOMDP of `method` (proposed / nvp); cached alpha vectors."""
+@dataclasses.dataclass(frozen=True)
+class PlannerSpec:
+    """One solved planner. kind: proposed (eq. 1 with lambda_scale times the configured weights),
+    nvp_lambda0 (avr's planner without lambda terms, plus a constant scan_cost per scan), nvp
+    (Atanasov et al.)."""
+    name: str
+    kind: str
+    lambda_scale: float = 1.0
+    scan_cost: float = 0.0
+
+
+def planner_arrays(cfg: Config, pm: PlanningModel, spec: PlannerSpec) -> dict:
+    """move [V, V], view [V], decision [G, H], timeout, lookahead of a planner."""
+    from avr.aor import task
+    if spec.kind == "proposed":
+        return dict(move=pm.move_cost, view=view_cost(cfg, pm, "proposed", spec.lambda_scale),
+                    decision=pm.decision, timeout=cfg.solver.timeout, lookahead=cfg.solver.lookahead)
+    if spec.kind == "nvp_lambda0":
+        return dict(move=pm.move_cost, view=np.full(len(pm.views), float(spec.scan_cost)),
+                    decision=pm.decision, timeout=cfg.solver.timeout, lookahead=cfg.solver.lookahead)
+    if spec.kind == "nvp":
+        move = task.nvp_scan_cost(pm.positions, pm.centre, cfg.viewpoints.radius,
+                                  cfg.nvp.measurement_cost)
+        return dict(move=move, view=np.zeros(len(pm.views)),
+                    decision=task.flat_decision_cost(pm.decision.shape[1], cfg.nvp.wrong_cost),
+                    timeout=cfg.nvp.timeout, lookahead=False)
+    raise ValueError(f"unknown planner kind {spec.kind!r}")
+
+
+def solve_planner(cfg: Config, pm: PlanningModel, spec, tag: str) -> tuple:
+    """Stage 5: solve the MOMDP of a planner (a PlannerSpec, or "proposed" / "nvp_lambda0");
+    cached alpha vectors. Returns (AlphaPolicy, solver info)."""
     from avr.aor import planner, task
     from avr.pomdp.model import AlphaVectors
-    vc = view_cost(cfg, pm, method)
+    if isinstance(spec, str):
+        spec = PlannerSpec(spec, spec)
+    arr = planner_arrays(cfg, pm, spec)
 
     def compute():
-        model = task.build_momdp(pm.obs_prob, pm.move_cost, vc, pm.decision, cfg.solver.discount)
-        log(f"solving {method} ({tag}): A={model.num_actions} X={model.num_x} Y={model.num_y} "
-            f"O={model.num_observations}, timeout {cfg.solver.timeout:g} s")
-        res = planner.solve_policy(model, timeout=cfg.solver.timeout,
-                                   precision=cfg.solver.precision, seed=cfg.seed)
-        log(f"  {method}: lower {res.lower:.4f} upper {res.upper:.4f} ({res.num_alpha} vectors, "
-            f"{res.time_s:.1f} s)")
+        model = task.build_momdp(pm.obs_prob, arr["move"], arr["view"], arr["decision"],
+                                 cfg.solver.discount)
+        log(f"solving {spec.name} ({tag}): A={model.num_actions} X={model.num_x} "
+            f"Y={model.num_y} O={model.num_observations}, timeout {arr['timeout']:g} s")
+        res = planner.solve_policy(model, timeout=arr["timeout"], precision=cfg.solver.precision,
+                                   seed=cfg.seed)
+        log(f"  {spec.name}: lower {res.lower:.4f} upper {res.upper:.4f} ({res.num_alpha} "
+            f"vectors, {res.time_s:.1f} s)")
         return dict(values=np.asarray(res.alphas.values), action=np.asarray(res.alphas.action),
                     x=np.asarray(res.alphas.x), lower=np.float64(res.lower),
                     upper=np.float64(res.upper), time_s=np.float64(res.time_s))
 
     inputs = dict(obs=hashlib.sha256(np.ascontiguousarray(pm.obs_prob).tobytes()).hexdigest(),
-                  move=pm.move_cost, view=vc, decision=pm.decision, solver=cfg.solver,
-                  seed=cfg.seed)
-    out = cached_npz(cfg.cache_dir, f"policy-{method}", inputs, compute, modules=_PLANNING_MODULES)
-    alphas = AlphaVectors(values=out["values"], action=out["action"], x=out["x"])
-    policy = planner.make_alpha_policy(alphas, pm.obs_prob, pm.move_cost, vc, pm.decision,
-                                       cfg.solver.discount, lookahead=cfg.solver.lookahead)
+                  move=arr["move"], view=arr["view"], decision=arr["decision"],
+                  solver=cfg.solver, timeout=arr["timeout"], seed=cfg.seed)
+    out = cached_npz(cfg.cache_dir, "policy", inputs, compute, modules=_PLANNING_MODULES)
+    alphas = pad_alphas(AlphaVectors(values=out["values"], action=out["action"], x=out["x"]))
+    policy = planner.make_alpha_policy(alphas, pm.obs_prob, arr["move"], arr["view"],
+                                       arr["decision"], cfg.solver.discount,
+                                       lookahead=arr["lookahead"])
     info = dict(lower=float(out["lower"]), upper=float(out["upper"]), time_s=float(out["time_s"]),
-                num_alpha=int(out["values"].shape[0]))
+                num_alpha=int(out["values"].shape[0]), timeout=float(arr["timeout"]))
     return policy, info
+
+
+def pad_alphas(alphas):
+    """Alpha vectors padded to the next power of two with vectors owned by no viewpoint (owner
+    -1, never selected), so that policies of similar size share one compiled episode kernel."""
+    from avr.pomdp.model import AlphaVectors
+    n = int(alphas.values.shape[0])
+    size = 1 << max(n - 1, 1).bit_length()
+    pad = size - n
+    return AlphaVectors(
+        values=np.concatenate([alphas.values, np.zeros((pad, alphas.values.shape[1]))]),
+        action=np.concatenate([alphas.action, np.zeros(pad, np.asarray(alphas.action).dtype)]),
+        x=np.concatenate([alphas.x, np.full(pad, -1, np.asarray(alphas.x).dtype)]))
 
 
 # ---------------------------------------------------------------------------------------------
 # Episodes
 
+PLANNER_KINDS = {"proposed": "proposed", "nvp": "nvp", "nvp_lambda0": "nvp_lambda0",
+                 "nvp_matched": "nvp_lambda0"}
+
+
 def method_kernel(cfg: Config, method: str, pm: PlanningModel, policies: dict, om):
     import jax.numpy as jnp
     from avr.aor import baselines, planner
-    if method in ("proposed", "nvp"):
+    if method in policies:
         return planner.alpha_choose, policies[method]
     if method == "greedy":
         return baselines.greedy_choose, baselines.GreedyParams(
@@ -393,9 +543,20 @@ def method_kernel(cfg: Config, method: str, pm: PlanningModel, policies: dict, o
     raise ValueError(method)
 
 
-def run_object(cfg: Config, om, pm: PlanningModel, policies: dict, scans: dict, table: dict,
-               true_class: int, true_yaw_deg: float, true_xy, runs: int, seed: int) -> dict:
-    """Every method's runs on one object (the same initial viewpoints and scan offsets)."""
+def initial_views(num_views: int, split: str) -> np.ndarray:
+    """Initial viewpoints (indices into the reachable views) of a split: tuning starts from the
+    even indices, evaluation from the odd ones (all of them when fewer than 2 views)."""
+    idx = np.arange(num_views)
+    if num_views < 2:
+        return idx
+    return idx[0::2] if split == "tune" else idx[1::2]
+
+
+def run_object(cfg: Config, om, pm: PlanningModel, policies: dict, scans: dict,
+               true_class: int, true_yaw_deg: float, true_xy, runs: int, seed: int,
+               methods, split: str = "eval") -> dict:
+    """Every method's runs on one object (the same initial viewpoints and scan offsets). A
+    planner answers by its own decision cost (NVP's flat loss: the MAP hypothesis)."""
     import jax
     import jax.numpy as jnp
     from avr.aor import evaluate
@@ -416,19 +577,79 @@ def run_object(cfg: Config, om, pm: PlanningModel, policies: dict, scans: dict, 
         num_classes=len(om.class_ids), horizon=cfg.eval.horizon)
     rng = np.random.default_rng([seed, 5])
     vr, m = scans["obs"].shape
-    x0 = jnp.asarray(rng.integers(0, vr, size=runs), jnp.int32)
+    starts = initial_views(vr, split)
+    x0 = jnp.asarray(rng.choice(starts, size=runs), jnp.int32)
     offsets = jnp.asarray(rng.integers(0, m, size=(runs, vr)), jnp.int32)
     keys = jax.random.split(jax.random.PRNGKey(seed), runs)
     out = {}
-    for method in METHODS:
+    for method in methods:
         choose, params = method_kernel(cfg, method, pm, policies, om)
-        res = evaluate.run_batch_jit(choose, params, tables, keys, x0, offsets)
+        t = tables
+        if method in policies:
+            t = tables.replace(decision=policies[method].decision)
+        res = evaluate.run_batch_jit(choose, params, t, keys, x0, offsets)
         out[method] = {k: np.asarray(v) for k, v in res.items()}
+        out[method]["x0"] = np.asarray(x0)
     return out
 
 
+def scan_terms(view_cost_arr, trace_views) -> np.ndarray:
+    """The lambda-term paid at every scan after the first: trace_views [R, T + 1] -> [R, T] (NaN
+    where no scan was taken)."""
+    v = np.asarray(trace_views)[:, 1:]
+    return np.where(v >= 0, np.asarray(view_cost_arr)[np.maximum(v, 0)], np.nan)
+
+
 # ---------------------------------------------------------------------------------------------
-# Outputs
+# Summaries
+
+RUN_FIELDS = ("belief", "steps", "torque", "correct", "guess", "e_loc_cm", "e_ori_deg", "x0")
+
+
+def pool(results: list) -> dict:
+    """Concatenate per-run arrays of several run_object outputs for one method."""
+    return {k: np.concatenate([np.asarray(r[k]) for r in results]) for k in results[0]}
+
+
+def method_row(metrics: dict) -> dict:
+    """One method's row: the paper's columns, totals and per-scan energy, final belief."""
+    from avr.aor import evaluate
+    row = {k: _clean(v) for k, v in evaluate.summarise(metrics).items()}
+    steps = np.asarray(metrics["steps"], np.float64)
+    torque = np.asarray(metrics["torque"], np.float64)
+    row.update(final_belief=row["belief"], torque_total=float(torque.sum()),
+               steps_total=float(steps.sum()), torque_per_scan=float(torque.sum() / steps.sum()),
+               runs=int(steps.size))
+    if "trace_energy" in metrics:
+        # The scans the method chose (the initial one, common to all methods, left out).
+        first = np.asarray(metrics["trace_energy"], np.float64)[:, 0]
+        chosen = steps.sum() - steps.size
+        row["torque_per_chosen_scan"] = (float((torque.sum() - first.sum()) / chosen)
+                                         if chosen > 0 else None)
+    return row
+
+
+def paired(a: dict, b: dict) -> dict:
+    """Paired tests of method a against b on the same runs (avr.stats): McNemar on class
+    accuracy, paired differences with CIs of scans, energy and energy per scan."""
+    from avr import stats
+    per_scan = lambda m: np.asarray(m["torque"], np.float64) / np.asarray(m["steps"], np.float64)
+    return dict(accuracy=stats.mcnemar(a["correct"], b["correct"]),
+                steps=stats.paired_diff(a["steps"], b["steps"]),
+                torque=stats.paired_diff(a["torque"], b["torque"]),
+                torque_per_scan=stats.paired_diff(per_scan(a), per_scan(b)),
+                final_belief=stats.paired_diff(a["belief"], b["belief"]))
+
+
+def goal(rows: dict, reference: str = "nvp_matched") -> dict:
+    """The issue's test: proposed's energy per scan at least 10 % below `reference`'s, with
+    class accuracy no lower (pooled over the targets)."""
+    p, r = rows["proposed"], rows[reference]
+    below = 1.0 - p["torque_per_scan"] / r["torque_per_scan"]
+    return dict(reference=reference, per_scan_saving=float(below),
+                accuracy_proposed=p["accuracy"], accuracy_reference=r["accuracy"],
+                met=bool(below >= 0.10 and p["accuracy"] >= r["accuracy"]))
+
 
 def _fmt(v, digits=2):
     return "–" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.{digits}f}"
@@ -486,8 +707,9 @@ def plot_fig2(path: Path, name: str, results: dict, methods=("proposed", "nvp"))
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(5.5, 5.5), sharex=True)
-    labels = {"proposed": "ours (λ1, λ2 > 0)", "nvp": "NVP (λ1 = λ2 = 0)", "greedy": "greedy IG",
-              "random": "random", "static": "static"}
+    labels = {"proposed": "ours (λ1, λ2 > 0)", "nvp": "NVP (Atanasov: 1 + great circle, flat loss)",
+              "nvp_lambda0": "NVP (λ1 = λ2 = 0)", "nvp_matched": "NVP + matched scan cost",
+              "greedy": "greedy IG", "random": "random", "static": "static"}
     max_steps = max(int(results[m]["steps"].max()) for m in methods)
     for m in methods:
         r = results[m]
@@ -512,116 +734,267 @@ def plot_fig2(path: Path, name: str, results: dict, methods=("proposed", "nvp"))
 
 # ---------------------------------------------------------------------------------------------
 
-def scenes(cfg: Config) -> list:
-    """One scene per target class: [(class, x, y, yaw_deg), ...], the target first."""
-    tx, ty = cfg.eval.target_position
-    return [[(t, float(tx), float(ty), float(cfg.eval.target_yaw_deg))]
-            + [(d[0], float(d[1]), float(d[2]), float(d[3])) for d in cfg.eval.distractors]
-            for t in cfg.eval.targets]
-
-
 def prepare_stages(cfg: Config, progress: bool = True) -> None:
     """Stages 1-4 only (perception, viewpoint tables, test scans): fills the cache, solves nothing
     (e.g. to run the perception on one machine and the solves on another)."""
     rec, om = build_perception(cfg, progress)
-    for spec in scenes(cfg):
-        for oi, (c, x, y, yaw) in enumerate(spec):
-            table = robot_table(cfg, (round(x, 6), round(y, 6)))
-            test_scans(cfg, rec, om, spec, oi, np.flatnonzero(table["reachable"]), progress)
+    for seed, split in [(s, "tune") for s in cfg.tune.seeds] + [(s, "eval") for s in cfg.eval.seeds]:
+        for si, spec in enumerate(scenes(cfg)):
+            inst = scene_instance(cfg, spec, seed, si)
+            for oi in range(len(spec) if split == "eval" else 1):
+                table = robot_table(cfg, plan_key(cfg, inst.estimate[oi]))
+                test_scans(cfg, rec, om, inst, oi, np.flatnonzero(table["reachable"]), progress)
+
+
+class Planners:
+    """Viewpoint tables, planning models and solved planners per planning position (lazy)."""
+
+    def __init__(self, cfg: Config, om):
+        self.cfg, self.om = cfg, om
+        self.models, self.policies, self.info = {}, {}, {}
+
+    def model(self, key) -> PlanningModel:
+        if key not in self.models:
+            table = robot_table(self.cfg, key)
+            self.models[key] = planning_model(self.cfg, self.om, table, key)
+            log(f"object position {key}: {len(self.models[key].views)} of "
+                f"{len(table['reachable'])} viewpoints reachable")
+        return self.models[key]
+
+    def policy(self, key, spec: PlannerSpec):
+        k = (key, spec)
+        if k not in self.policies:
+            self.policies[k], self.info[f"{spec.name}@{key}"] = solve_planner(
+                self.cfg, self.model(key), spec, f"object at {key}")
+        return self.policies[k]
+
+
+def run_split(cfg: Config, rec, om, planners: Planners, seeds, split: str, specs_for, runs: int,
+              progress: bool, all_objects: bool) -> dict:
+    """Episodes of the methods specs_for(key) (name -> PlannerSpec or None for a baseline) on every
+    scene instance of `seeds`. Returns {(seed, scene, object): {method: per-run arrays}} plus the
+    truth of each entry under "_truth"."""
+    from avr.aor import objects
+    out = {}
+    for seed in seeds:
+        for si, spec in enumerate(scenes(cfg)):
+            inst = scene_instance(cfg, spec, seed, si)
+            for oi in (range(len(spec)) if all_objects else (0,)):
+                c, x, y, yaw = inst.spec[oi]
+                key = plan_key(cfg, inst.estimate[oi])
+                pm = planners.model(key)
+                methods = specs_for(key, oi)
+                policies = {name: planners.policy(key, s) for name, s in methods.items()
+                            if s is not None}
+                scans = test_scans(cfg, rec, om, inst, oi, pm.views, progress)
+                res = run_object(cfg, om, pm, policies, scans, objects.class_index(c), yaw, (x, y),
+                                 runs, seed * 1000 + si * 10 + oi, list(methods), split)
+                for name, s in methods.items():
+                    if s is not None:
+                        res[name]["scan_term"] = scan_terms(planner_arrays(cfg, pm, s)["view"],
+                                                            res[name]["trace_views"])
+                res["_truth"] = dict(cls=c, yaw_deg=yaw, xy=(x, y), est=inst.estimate[oi].tolist(),
+                                     key=key)
+                out[(seed, si, oi)] = res
+    return out
+
+
+def choose_lambda(cfg: Config, tuning: dict) -> dict:
+    """lambda scale with the least mean energy on the tuning runs among those whose class accuracy
+    is no lower than nvp_lambda0's there (else the most accurate, then the cheapest)."""
+    rows = {}
+    names = [f"proposed_x{s:g}" for s in cfg.tune.lambda_scales] + ["nvp_lambda0"]
+    for name in names:
+        m = pool([r[name] for r in tuning.values()])
+        rows[name] = method_row(m)
+    ref = rows["nvp_lambda0"]["accuracy"]
+    cands = [(s, rows[f"proposed_x{s:g}"]) for s in cfg.tune.lambda_scales]
+    ok = [(s, r) for s, r in cands if r["accuracy"] >= ref]
+    if ok:
+        best = min(ok, key=lambda sr: (sr[1]["torque"], sr[0]))[0]
+        rule = "least mean energy with accuracy >= nvp_lambda0's"
+    else:
+        best = max(cands, key=lambda sr: (sr[1]["accuracy"], -sr[1]["torque"]))[0]
+        rule = "no scale reached nvp_lambda0's accuracy: the most accurate"
+    return dict(scale=float(best), lambda_m=cfg.proposed.lambda_m * best,
+                lambda_e=cfg.proposed.lambda_e * best, rule=rule, tuning_rows=rows,
+                seeds=list(cfg.tune.seeds), runs_per_target=cfg.tune.runs)
 
 
 def run(cfg: Config, out: Path, progress: bool = True, command: str = "") -> dict:
     import jax
     jax.config.update("jax_compilation_cache_dir", str(REPO / ".cache" / "jax"))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    from avr.aor import objects
+    from avr.aor import objects, task
     t_start = time.perf_counter()
     timings = {}
     out.mkdir(parents=True, exist_ok=True)
     rec, om = build_perception(cfg, progress)
     timings["perception_s"] = time.perf_counter() - t_start
+    planners = Planners(cfg, om)
 
-    # Per object position: viewpoint table, planning model and the two solved planners.
-    positions = {}
-    solver_info = {}
+    # 1. lambda on held-out seeds and initial viewpoints (target objects only).
     t = time.perf_counter()
-    for spec in scenes(cfg):
-        for c, x, y, yaw in spec:
-            key = (round(x, 6), round(y, 6))
-            if key in positions:
-                continue
-            table = robot_table(cfg, key)
-            pm = planning_model(cfg, om, table)
-            log(f"object position {key}: {len(pm.views)} of {len(table['reachable'])} viewpoints "
-                f"reachable")
-            policies = {}
-            for method in ("proposed", "nvp"):
-                policies[method], solver_info[f"{method}@{key}"] = solve_planner(
-                    cfg, pm, method, f"object at {key}")
-            positions[key] = (table, pm, policies)
-    timings["planning_s"] = time.perf_counter() - t
+    sweep = {f"proposed_x{s:g}": PlannerSpec(f"proposed_x{s:g}", "proposed", lambda_scale=s)
+             for s in cfg.tune.lambda_scales}
+    base = PlannerSpec("nvp_lambda0", "nvp_lambda0")
+    if cfg.tune.seeds:
+        tuning = run_split(cfg, rec, om, planners, cfg.tune.seeds, "tune",
+                           lambda key, oi: dict(sweep, nvp_lambda0=base), cfg.tune.runs,
+                           progress, all_objects=False)
+        lam = choose_lambda(cfg, tuning)
+        chosen = f"proposed_x{lam['scale']:g}"
+        terms = np.concatenate([r[chosen]["scan_term"].reshape(-1) for r in tuning.values()])
+        terms = terms[np.isfinite(terms)]
+        matched = float(terms.mean()) if terms.size else float("nan")
+        matched_source = f"mean lambda-term of {chosen}'s {terms.size} scans in the tuning runs"
+    else:
+        lam = dict(scale=1.0, lambda_m=cfg.proposed.lambda_m, lambda_e=cfg.proposed.lambda_e,
+                   rule="no tuning seeds: the configured weights")
+        matched = float("nan")
+    if not np.isfinite(matched):
+        # Nothing to average (no tuning, or proposed never moved there): the hemisphere mean,
+        # which is lambda1 + lambda2 since each term is divided by its hemisphere mean.
+        matched = lam["lambda_m"] + lam["lambda_e"]
+        matched_source = "hemisphere mean of the lambda-term (lambda1 + lambda2)"
+    lam.update(matched_scan_cost=matched, matched_source=matched_source)
+    log(f"lambda scale {lam['scale']:g} ({lam['rule']}); nvp_matched scan cost {matched:.4f} "
+        f"({matched_source})")
+    timings["tuning_s"] = time.perf_counter() - t
 
+    # 2. Evaluation: every method on every object; the Pareto sweeps on the targets.
     t = time.perf_counter()
-    batches = [(cfg.eval.runs, out)]
-    if cfg.eval.large_runs > 0:
-        batches.append((cfg.eval.large_runs, out / f"runs{cfg.eval.large_runs}"))
-    results = {}
-    for runs, where in batches:
-        results[runs] = evaluate_and_write(cfg, rec, om, positions, runs, where, progress)
-    timings["episodes_s"] = time.perf_counter() - t
+    main = dict(proposed=PlannerSpec("proposed", "proposed", lambda_scale=lam["scale"]),
+                nvp=PlannerSpec("nvp", "nvp"), nvp_lambda0=base,
+                nvp_matched=PlannerSpec("nvp_matched", "nvp_lambda0", scan_cost=matched),
+                greedy=None, random=None, static=None)
+    front = dict(sweep)
+    for c in cfg.pareto.scan_costs:
+        front[f"nvp_c{c:g}"] = PlannerSpec(f"nvp_c{c:g}", "nvp_lambda0", scan_cost=float(c))
+
+    def specs_for(key, oi):
+        return dict(main, **front) if oi == 0 else dict(main)
+
+    evaluation = run_split(cfg, rec, om, planners, cfg.eval.seeds, "eval", specs_for,
+                           cfg.eval.runs, progress, all_objects=True)
+    timings["evaluation_s"] = time.perf_counter() - t
     timings["total_s"] = time.perf_counter() - t_start
-    for runs, where in batches:
-        comp = comparison(results[runs])
-        meta = dict(command=command, config=dataclasses.asdict(cfg), runs_per_object=runs,
-                    timings=timings, solver=solver_info, comparison=comp,
-                    model=dict(hypotheses=om.hyps.num, observations=om.num_observations,
-                               classes=[objects.class_names()[c] for c in om.class_ids]),
-                    viewpoints={f"{k}": dict(reachable=int(len(v[1].views)),
-                                             total=int(len(v[0]["reachable"])),
-                                             source=str(v[0].get("source", "")))
-                                for k, v in positions.items()})
-        (where / "meta.json").write_text(json.dumps(meta, indent=2, default=json_default))
-        if comp:
-            log(f"{runs} runs per object: energy saving vs NVP {100 * comp['saving']:.1f} % "
-                f"(accuracy {comp['accuracy_proposed']:.2f} vs {comp['accuracy_nvp']:.2f}); "
-                f"goal met: {comp['goal_met']}")
+    summary = write_outputs(cfg, out, om, evaluation, lam, main, front, planners, timings, command)
     log(f"done in {timings['total_s']:.1f} s -> {out}")
-    return results[cfg.eval.runs]
+    return summary
 
 
-def evaluate_and_write(cfg: Config, rec, om, positions: dict, runs: int, out: Path,
-                       progress: bool) -> dict:
-    """Episodes of every method on every object of every scene; summary, tables, plots in out."""
-    from avr.aor import evaluate, objects
-    out.mkdir(parents=True, exist_ok=True)
-    summary, per_object, runs_out = {}, [], {}
-    for si, spec in enumerate(scenes(cfg)):
-        for oi, (c, x, y, yaw) in enumerate(spec):
-            table, pm, policies = positions[(round(x, 6), round(y, 6))]
-            scans = test_scans(cfg, rec, om, spec, oi, pm.views, progress)
-            res = run_object(cfg, om, pm, policies, scans, table, objects.class_index(c), yaw,
-                             (x, y), runs, cfg.seed * 1000 + si * 10 + oi)
-            rows = {m: {k: _clean(v) for k, v in evaluate.summarise(res[m]).items()}
-                    for m in METHODS}
-            per_object.append((spec[0][0], oi, c, rows))
-            if oi == 0:
-                summary[c] = rows
-                runs_out[c] = {m: {k: np.asarray(v).tolist() for k, v in res[m].items()
-                                   if k in ("belief", "steps", "torque", "correct", "guess",
-                                            "e_loc_cm", "e_ori_deg", "trace_views",
-                                            "trace_belief", "trace_energy")}
-                               for m in METHODS}
-                plot_fig2(out / f"fig2_{c}.png", c, res)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    write_tables(out, summary)
-    lines = ["scene_target,object_index,object,method," + ",".join(METRICS)]
-    for target, oi, c, rows in per_object:
-        for method, s in rows.items():
-            lines.append(f"{target},{oi},{c},{method}," + ",".join(str(s[k]) for k in METRICS))
-    (out / "objects.csv").write_text("\n".join(lines) + "\n")
-    (out / "runs.json").write_text(json.dumps(runs_out))
+def write_outputs(cfg, out: Path, om, evaluation: dict, lam: dict, main: dict, front: dict,
+                  planners: Planners, timings: dict, command: str) -> dict:
+    from avr.aor import objects
+    targets = [(k, v) for k, v in evaluation.items() if k[2] == 0]
+    methods = list(main)
+    per_object, pooled_runs = {}, {}
+    for name in methods:
+        for (seed, si, oi), res in targets:
+            per_object.setdefault(res["_truth"]["cls"], {}).setdefault(name, []).append(res[name])
+    summary_objects = {c: {m: method_row(pool(v)) for m, v in per.items()}
+                       for c, per in per_object.items()}
+    all_runs = {m: pool([res[m] for _, res in targets]) for m in list(main) + list(front)}
+    all_rows = {m: method_row(all_runs[m]) for m in methods}
+    tests = {f"proposed_vs_{b}": paired(all_runs["proposed"], all_runs[b])
+             for b in ("nvp_matched", "nvp", "nvp_lambda0", "greedy", "random", "static")}
+    tests_per_object = {c: {f"proposed_vs_{b}": paired(pool(per["proposed"]), pool(per[b]))
+                            for b in ("nvp_matched", "nvp", "nvp_lambda0")}
+                        for c, per in per_object.items()}
+    pareto = []
+    for name in list(front) + ["proposed", "nvp_matched", "nvp_lambda0", "nvp"]:
+        spec = main.get(name) or front[name]
+        r = method_row(all_runs[name])
+        pareto.append(dict(name=name, kind=spec.kind, lambda_scale=spec.lambda_scale
+                           if spec.kind == "proposed" else 0.0, scan_cost=spec.scan_cost,
+                           torque=r["torque"], torque_per_scan=r["torque_per_scan"],
+                           final_belief=r["final_belief"], accuracy=r["accuracy"],
+                           steps=r["steps"]))
+    others = {}
+    for (seed, si, oi), res in evaluation.items():
+        if oi == 0:
+            continue
+        for m in methods:
+            others.setdefault(res["_truth"]["cls"], {}).setdefault(m, []).append(res[m])
+    objects_rows = {c: {m: method_row(pool(v)) for m, v in per.items()} for c, per in others.items()}
+    truth = [dict(seed=k[0], scene=k[1], object=k[2], **{a: (list(b) if isinstance(b, tuple) else b)
+                                                         for a, b in res["_truth"].items()})
+             for k, res in evaluation.items()]
+    est_err = [float(np.hypot(*(np.array(t["est"]) - np.array(t["xy"])))) for t in truth]
+    summary = dict(
+        objects=summary_objects, all_targets=all_rows, goal=goal(all_rows),
+        paired=tests, paired_per_object=tests_per_object, lambda_selection=lam, pareto=pareto,
+        other_objects=objects_rows,
+        protocol=dict(eval_seeds=list(cfg.eval.seeds), runs_per_target_and_seed=cfg.eval.runs,
+                      tune_seeds=list(cfg.tune.seeds), tune_runs=cfg.tune.runs,
+                      instance_jitter=cfg.perception.instance_jitter,
+                      random_yaw=cfg.eval.random_yaw, yaw_grid_margin_deg=cfg.eval.yaw_grid_margin_deg,
+                      target_yaws_deg=[t["yaw_deg"] for t in truth if t["object"] == 0],
+                      position_estimate_error_cm=dict(mean=100 * float(np.mean(est_err)),
+                                                      max=100 * float(np.max(est_err))),
+                      plan_positions=sorted({str(t["key"]) for t in truth})),
+        solver=planners.info, timings=timings, command=command, commit=_commit(),
+        model=dict(hypotheses=om.hyps.num, observations=om.num_observations,
+                   classes=[objects.class_names()[c] for c in om.class_ids]))
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=json_default))
+    write_tables(out, summary_objects)
+    write_pareto(out, pareto)
+    runs_out = {f"{k[0]}/{k[1]}/{k[2]}": dict(truth=res["_truth"], **{
+        m: {f: np.asarray(res[m][f]).tolist() for f in RUN_FIELDS + ("trace_views",)}
+        for m in methods}) for k, res in evaluation.items()}
+    (out / "runs.json").write_text(json.dumps(runs_out, default=json_default))
+    for c, per in per_object.items():
+        plot_fig2(out / f"fig2_{c}.png", c, {m: pool(per[m]) for m in ("proposed", "nvp_matched", "nvp")},
+                  methods=("proposed", "nvp_matched", "nvp"))
+    g = summary["goal"]
+    log(f"energy per scan: proposed {all_rows['proposed']['torque_per_scan']:.1f}, nvp_matched "
+        f"{all_rows['nvp_matched']['torque_per_scan']:.1f} ({100 * g['per_scan_saving']:.1f} % "
+        f"lower); accuracy {g['accuracy_proposed']:.3f} vs {g['accuracy_reference']:.3f}; "
+        f"met: {g['met']}")
     return summary
-    return summary
+
+
+def _commit() -> str:
+    import subprocess
+    try:
+        return subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True,
+                              text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
+def write_pareto(out: Path, pareto: list) -> None:
+    """pareto.csv and pareto.png: mean energy per run against mean final belief of the true class."""
+    cols = ("name", "kind", "lambda_scale", "scan_cost", "torque", "torque_per_scan",
+            "final_belief", "accuracy", "steps")
+    lines = [",".join(cols)] + [",".join(str(p[c]) for c in cols) for p in pareto]
+    (out / "pareto.csv").write_text("\n".join(lines) + "\n")
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6, 4.2))
+    for kind, label, marker in (("proposed", "proposed (λ scale)", "o"),
+                                ("nvp_lambda0", "NVP λ=0 + scan cost c", "s"),
+                                ("nvp", "NVP (Atanasov)", "^")):
+        pts = sorted([p for p in pareto if p["kind"] == kind], key=lambda p: p["torque"])
+        if not pts:
+            continue
+        ax.plot([p["torque"] for p in pts], [p["final_belief"] for p in pts], marker=marker,
+                linestyle="-" if len(pts) > 1 else "none", label=label)
+        for p in pts:
+            tag = {"proposed": f"×{p['lambda_scale']:g}", "nvp_lambda0": f"c={p['scan_cost']:.2g}",
+                   "nvp": "NVP"}[kind]
+            if p["name"] in ("proposed", "nvp_matched"):
+                tag = p["name"]
+            ax.annotate(tag, (p["torque"], p["final_belief"]), fontsize=7,
+                        xytext=(3, 3), textcoords="offset points")
+    ax.set_xlabel("energy: mean Σ ||g(q)||² per run [N²m²]")
+    ax.set_ylabel("mean final belief of the true class")
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(out / "pareto.png", dpi=110)
+    plt.close(fig)
 
 
 def main(argv=None) -> int:

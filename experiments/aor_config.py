@@ -90,6 +90,32 @@ class SolverConfig:
 
 
 @dataclass(frozen=True)
+class NvpConfig:
+    # NVP as Atanasov et al. define it: each scan costs measurement_cost + the great-circle
+    # distance (m) on the viewing sphere, any wrong hypothesis (class or yaw) costs wrong_cost,
+    # and it acts by the best alpha vector (no lookahead) of a solve of `timeout` seconds.
+    measurement_cost: float = 1.0
+    wrong_cost: float = 12.0
+    timeout: float = 120.0
+
+
+@dataclass(frozen=True)
+class TuneConfig:
+    # lambda (both weights times a scale) is chosen on these held-out seeds and on initial
+    # viewpoints disjoint from the evaluation's (even reachable-view indices; evaluation: odd).
+    seeds: tuple = (101, 102)
+    runs: int = 10                   # runs per target and tuning seed
+    lambda_scales: tuple = (0.5, 1.0, 2.0)
+
+
+@dataclass(frozen=True)
+class ParetoConfig:
+    # Constant scan costs added to NVP (lambda = 0) for the energy / final-belief front; the
+    # proposed planner's points are the tuning scales, its chosen one and nvp_matched's constant.
+    scan_costs: tuple = (0.1, 0.3)
+
+
+@dataclass(frozen=True)
 class GreedyConfig:
     beta: float = 2.0                # nats per unit of move cost
 
@@ -109,6 +135,20 @@ class EvalConfig:
     horizon: int = 12                # at most this many scans after the initial one
     target_position: tuple = (0.0, 0.0)
     target_yaw_deg: float = 60.0
+    # Evaluation seeds: each draws the test scans' noise, the object instances (jitter), the
+    # target yaw (random_yaw) and the initial viewpoints. The perception stages use `seed`.
+    seeds: tuple = (1, 2, 3)
+    # Target yaw drawn per seed and scene, uniform on [0, 360) at least yaw_grid_margin_deg from
+    # the 30-degree hypothesis grid (false: target_yaw_deg).
+    random_yaw: bool = False
+    yaw_grid_margin_deg: float = 5.0
+    # Overview scans that locate the objects (cameras on the sphere about the table centre).
+    overview_azimuths_deg: tuple = (180.0, 60.0, 300.0)
+    overview_elevation_deg: float = 65.0
+    overview_radius: float = 0.9
+    # Plans (viewpoint table, policies) are kept for object positions on this grid (m); each
+    # object uses the plan of its estimated position snapped to the grid.
+    plan_grid_m: float = 0.05
     # Other objects in the scene, [class, x, y, yaw_deg]; all are recognised, object by object.
     distractors: tuple = ()
 
@@ -127,6 +167,9 @@ class Config:
     cost: CostConfig = field(default_factory=CostConfig)
     proposed: ProposedConfig = field(default_factory=ProposedConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
+    nvp: NvpConfig = field(default_factory=NvpConfig)
+    tune: TuneConfig = field(default_factory=TuneConfig)
+    pareto: ParetoConfig = field(default_factory=ParetoConfig)
     greedy: GreedyConfig = field(default_factory=GreedyConfig)
     random: RandomConfig = field(default_factory=RandomConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
@@ -259,6 +302,36 @@ def validate(cfg: Config, source: str) -> None:
     for key in ("lambda_m", "lambda_e"):
         if getattr(cfg.proposed, key) < 0:
             raise ConfigError(f"{source}: 'proposed.{key}' must be >= 0")
+    for key, value in (("nvp.measurement_cost", cfg.nvp.measurement_cost),
+                       ("nvp.wrong_cost", cfg.nvp.wrong_cost), ("nvp.timeout", cfg.nvp.timeout),
+                       ("eval.plan_grid_m", cfg.eval.plan_grid_m),
+                       ("eval.overview_radius", cfg.eval.overview_radius)):
+        if not value > 0:
+            raise ConfigError(f"{source}: '{key}' must be > 0, got {value!r}")
+    for key, seeds in (("eval.seeds", cfg.eval.seeds), ("tune.seeds", cfg.tune.seeds)):
+        if not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds):
+            raise ConfigError(f"{source}: '{key}' must be a list of integers, got {seeds!r}")
+    if not cfg.eval.seeds:
+        raise ConfigError(f"{source}: 'eval.seeds' must not be empty")
+    overlap = set(cfg.eval.seeds) & set(cfg.tune.seeds)
+    if overlap:
+        raise ConfigError(f"{source}: 'tune.seeds' and 'eval.seeds' share {sorted(overlap)}: lambda "
+                          f"must be chosen on held-out seeds")
+    if cfg.tune.seeds and (cfg.tune.runs < 1 or not cfg.tune.lambda_scales
+                           or not all(isinstance(x, (int, float)) and x >= 0
+                                      for x in cfg.tune.lambda_scales)):
+        raise ConfigError(f"{source}: 'tune.runs' must be >= 1 and 'tune.lambda_scales' a non-empty "
+                          f"list of numbers >= 0")
+    if not all(isinstance(x, (int, float)) and x >= 0 for x in cfg.pareto.scan_costs):
+        raise ConfigError(f"{source}: 'pareto.scan_costs' must be numbers >= 0")
+    if not cfg.eval.overview_azimuths_deg:
+        raise ConfigError(f"{source}: 'eval.overview_azimuths_deg' must not be empty")
+    if not 0 <= cfg.eval.yaw_grid_margin_deg < 15:
+        raise ConfigError(f"{source}: 'eval.yaw_grid_margin_deg' must be in [0, 15), got "
+                          f"{cfg.eval.yaw_grid_margin_deg}")
+    if not 0 <= cfg.perception.instance_jitter < 0.4:
+        raise ConfigError(f"{source}: 'perception.instance_jitter' must be in [0, 0.4), got "
+                          f"{cfg.perception.instance_jitter}")
     if len(cfg.robot.base) != 3 or len(cfg.eval.target_position) != 2:
         raise ConfigError(f"{source}: 'robot.base' must be [x, y, z] and 'eval.target_position' [x, y]")
 

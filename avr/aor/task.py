@@ -137,3 +137,38 @@ def build_momdp(obs_prob, move_cost, view_cost, decision, discount: float,
         action_names=tuple(f"move_{n}" for n in view_names) + decide_names,
         observation_names=tuple(names.get("observations", ())),
         x_names=view_names + ("decided",), y_names=hyp_names, source="aor task")
+
+
+# ---------------------------------------------------------------------------------------------
+# NVP as Atanasov et al. (2014) define it, and the matched control.
+
+def great_circle_distances(positions, centre, radius: float) -> np.ndarray:
+    """Great-circle distances [V, V] (m) between sensor positions [V, 3] on the sphere of `radius`
+    about `centre` [3]: radius * angle between the unit directions from the centre."""
+    d = np.asarray(positions, np.float64) - np.asarray(centre, np.float64)
+    u = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    return float(radius) * np.arccos(np.clip(u @ u.T, -1.0, 1.0))
+
+
+def nvp_scan_cost(positions, centre, radius: float, measurement_cost: float = 1.0) -> np.ndarray:
+    """Atanasov et al.'s cost of the next scan from x at v' [V (x), V (v')]: a measurement cost
+    (1) plus the great-circle distance travelled on the viewing sphere (re-scanning in place
+    costs the measurement alone)."""
+    return measurement_cost + great_circle_distances(positions, centre, radius)
+
+
+def flat_decision_cost(num_hypotheses: int, wrong_cost: float) -> np.ndarray:
+    """Atanasov et al.'s loss: `wrong_cost` for any wrong hypothesis (class or yaw), 0 for the
+    right one. -> [G = H, H]."""
+    if not wrong_cost > 0:
+        raise ModelError(f"nvp.wrong_cost must be > 0, got {wrong_cost!r}")
+    return wrong_cost * (1.0 - np.eye(int(num_hypotheses)))
+
+
+def mean_scan_term(view_cost, scanned_views) -> float:
+    """Mean of view_cost [V] over the scans a planner took after the initial one: scanned_views
+    [R, T] viewpoint ids, -1 where no scan was taken. The matched control's constant (NaN when no
+    run moved)."""
+    views = np.asarray(scanned_views).reshape(-1)
+    views = views[views >= 0]
+    return float(np.mean(np.asarray(view_cost, np.float64)[views])) if views.size else float("nan")
