@@ -60,7 +60,8 @@ def random_state(pm, rng, vectors_per_owner=5, points_per_owner=3):
     pb = (pb / pb.sum(-1, keepdims=True)).astype(np.float32)
     pv = (np.sum(pb * corner[pown], -1) - rng.uniform(0, 1, m)).astype(np.float32)
     vec = (vals, np.zeros((n, y_n), np.float32), np.zeros(n, np.int32), own)
-    st = S._build_state(pm, vec, (pb, pv, pown), corner, 64, 64, 64, 64)
+    st = S.with_contents(S.init(pm, blind=blind, corner=corner, capacity=(64, 64)), vec,
+                         (pb, pv, pown), (64, 64))
     return st, dict(vals=vals, own=own, pb=pb, pv=pv, pown=pown, corner=corner)
 
 
@@ -107,11 +108,10 @@ def numpy_backup(model, ref, x, b):
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 @pytest.mark.parametrize("saw_rows", [64, 2])
-def test_backup_matches_numpy_enumeration(seed, saw_rows, monkeypatch):
+def test_backup_matches_numpy_enumeration(seed, saw_rows):
     """Both bounds and the new vector at random beliefs; saw_rows 2 forces the sawtooth onto
     the heaviest rows only (the others get the corner interpolation, also an upper bound)."""
-    monkeypatch.setattr(S, "TIER_SAW_ROWS", saw_rows)
-    monkeypatch.setattr(S, "SAW_ROWS", saw_rows)
+    cfg = S.SolverConfig(tier_saw_rows=saw_rows, saw_rows=saw_rows)
     model = mixed_momdp(seed)
     pm = prepare(model)
     assert pm.static_a == (0, 1) and pm.other_a == (2, 3)
@@ -121,14 +121,14 @@ def test_backup_matches_numpy_enumeration(seed, saw_rows, monkeypatch):
         x = int(rng.integers(model.num_x))
         b = rng.random(pm.shape[2]) ** 2
         b = (b / b.sum()).astype(np.float32)
-        out = S._backup_point(pm, st, np.int32(x), b, False)
+        out = S._backup_point(pm, st, np.int32(x), b, False, cfg)
         q_low, q_up, vec = numpy_backup(model, ref, x, b.astype(np.float64))
-        np.testing.assert_allclose(np.asarray(out["q_low"]), q_low, rtol=1e-5, atol=1e-4)
-        np.testing.assert_allclose(np.asarray(out["new_vec"]), vec, rtol=1e-5, atol=1e-4)
+        np.testing.assert_allclose(np.asarray(out.q_lower), q_low, rtol=1e-5, atol=1e-4)
+        np.testing.assert_allclose(np.asarray(out.new_vector), vec, rtol=1e-5, atol=1e-4)
         if saw_rows >= 64:
-            np.testing.assert_allclose(np.asarray(out["q_up"]), q_up, rtol=1e-5, atol=1e-4)
+            np.testing.assert_allclose(np.asarray(out.q_upper), q_up, rtol=1e-5, atol=1e-4)
         else:       # fewer sawtooth rows: still an upper bound of the reference, never below it
-            assert np.all(np.asarray(out["q_up"]) >= q_up - 1e-4)
+            assert np.all(np.asarray(out.q_upper) >= q_up - 1e-4)
 
 
 def test_static_actions_need_moves_independent_of_y():

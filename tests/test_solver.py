@@ -21,7 +21,7 @@ from scipy.optimize import linprog
 from avr.pomdp import solver as solver_mod
 from avr.pomdp.bounds import blind_lower, fib_upper, prepare
 from avr.pomdp.model import dense_transition, make_momdp, make_pomdp, to_flat
-from avr.pomdp.solver import solve
+from avr.pomdp.solver import SolverConfig, solve
 
 DATA = os.path.join(os.path.dirname(__file__), "..", "avr", "data")
 
@@ -289,18 +289,16 @@ def test_random_two_state_pomdp_against_grid_bracket():
     _check_history(res)
 
 
-def test_momdp_against_exact_vi_of_flat_equivalent(monkeypatch):
+def test_momdp_against_exact_vi_of_flat_equivalent():
     """Per-x alpha vectors (MOMDP path), with capacities small enough that the buffers must
     grow and be pruned during the solve."""
-    monkeypatch.setattr(solver_mod, "INIT_VECTORS", 8)
-    monkeypatch.setattr(solver_mod, "INIT_POINTS", 8)
-    monkeypatch.setattr(solver_mod, "BUFFER_BYTES", 0)
+    cfg = SolverConfig(init_vectors=8, init_points=8, buffer_bytes=0, trials=2, depth=8)
     m = random_momdp(5)
     flat = momdp_as_pomdp(m)
     h = 40
     v_exact = float(np.max(exact_vi(flat, h) @ np.asarray(flat.initial_belief)))
     err = vi_error(flat, h) + 1e-4
-    res = solve(m, timeout=240, precision=1e-3, trials=2, depth=8)
+    res = solve(m, cfg, timeout=240, precision=1e-3)
     assert res.lower <= v_exact + err and res.upper >= v_exact - err
     assert abs(res.lower - v_exact) <= 1e-3 + err
     _check_history(res)

@@ -1,9 +1,10 @@
 """Value bounds for MOMDPs: blind-policy lower bound, fast informed (FIB) upper bound, the
 sawtooth upper-bound interpolation, and alpha-vector lower-bound evaluation.
 
-Axis glossary: A actions, X observed values, Y hidden values, K successor slots, O observations,
-J distinct successor x' of one x (over all actions), N alpha vectors, C vectors (or points) of one
-owner x, B belief points.
+Axis glossary (docs/axes.md): A actions, X observed values, Y hidden values, K successor slots,
+O observations, J distinct successor x' of one x (over all actions), L live successor pairs
+(x', o) of one (x, a), G rows of one owner in a backup tier, N alpha vectors, U upper-bound
+points, B belief points, M variants. A_s / A_o: the static-y actions / the others.
 
 Everything works on a `Prepared` model: the MOMDP's arrays plus host-side index tables that the
 point-based backup needs (which x' each successor slot goes to, as a position j in the list of
@@ -15,6 +16,7 @@ so every iterate is itself a valid bound and stopping early only loosens it.
 """
 from __future__ import annotations
 
+import dataclasses
 from functools import partial
 
 import jax
@@ -62,12 +64,12 @@ class Prepared:
     # Actions that leave y unchanged and move x independently of y ("static-y": every action of
     # both papers' tasks, RockSample's moves and checks) skip the scatter / gather over slots:
     # their successor rows are b * pl_rows and their expectations read whole rows of values.
-    rows_x: Array       # [S, X, K] int32  x' of slot k (static actions)
-    rows_p: Array       # [S, X, K, Y] f32  next_prob, slot-major
-    pl_rows: Array      # [S, X, L, Y] f32  sum_k prob_live: p(x'_l, o_l | x, y, a)
-    static_a: tuple = struct.field(pytree_node=False)   # the S static-y actions
-    other_a: tuple = struct.field(pytree_node=False)    # the others, N = A - S
-    discount: float = struct.field(pytree_node=False)
+    rows_x: Array       # [A_s, X, K] int32  x' of slot k (static actions)
+    rows_p: Array       # [A_s, X, K, Y] f32  next_prob, slot-major
+    pl_rows: Array      # [A_s, X, L, Y] f32  sum_k prob_live: p(x'_l, o_l | x, y, a)
+    discount: Array     # [] f32, a leaf: variants of one structure may differ in it
+    static_a: tuple = struct.field(pytree_node=False)   # the A_s static-y actions
+    other_a: tuple = struct.field(pytree_node=False)    # the others, A_o = A - A_s
     num_groups: int = struct.field(pytree_node=False)      # G: most distinct x' in one row
     singleton_groups: bool = struct.field(pytree_node=False)  # every live group has one slot
     dense: bool = struct.field(pytree_node=False)  # flat and small: backups use dense matmuls
@@ -83,17 +85,50 @@ class Prepared:
         return a, x, y, k, int(self.prob_obs.shape[-1]), int(self.succ.shape[1])
 
 
-def prepare(model) -> Prepared:
-    """Host-side: validate the discount and build the index tables. POMDP or MOMDP."""
+INDEX_FIELDS = ("next_x", "next_y", "branch", "succ", "group", "live_x", "live_j", "tier_owner",
+                 "tier_rows", "rows_x")
+
+
+def batch_axes(pm: Prepared) -> Prepared:
+    """`in_axes` for vmapping over a stacked Prepared (`prepare_batch`): float leaves carry the
+    variant axis M (0), the shared index tables none (None)."""
+    return pm.replace(**{f.name: jax.tree_util.tree_map(
+        lambda _: None if f.name in INDEX_FIELDS else 0, getattr(pm, f.name))
+        for f in dataclasses.fields(pm) if f.metadata.get("pytree_node", True)})
+
+
+def _discount(model) -> float:
+    return float(np.asarray(model.discount))
+
+
+def prepare(model, pattern=None) -> Prepared:
+    """Host-side: validate the discount and build the index tables. POMDP or MOMDP.
+
+    pattern: a model of the same shape and the same next_x / next_y whose positive entries
+    (next_prob, observation) include the model's: the index tables (live successors, tiers,
+    static actions) are built from it, the float leaves from `model`, so that variants with
+    different sparsity share one structure (`prepare_batch`)."""
     m = as_momdp(model)
-    if not (0.0 < m.discount < 1.0):
-        raise ModelError(f"solver needs a discount in (0, 1) for bounded values, got {m.discount!r}")
-    nx = np.asarray(m.next_x, np.int64)
-    ny = np.asarray(m.next_y, np.int64)
+    gamma = _discount(m)
+    if not (0.0 < gamma < 1.0):
+        raise ModelError(f"solver needs a discount in (0, 1) for bounded values, got {gamma!r}")
+    pat = m if pattern is None else as_momdp(pattern)
+    nx = np.asarray(pat.next_x, np.int64)
+    ny = np.asarray(pat.next_y, np.int64)
+    if pattern is not None and (nx.shape != np.shape(m.next_x) or
+                                not np.array_equal(nx, np.asarray(m.next_x)) or
+                                not np.array_equal(ny, np.asarray(m.next_y))):
+        raise ModelError("prepare: the model's next_x / next_y differ from the pattern's "
+                         "(variants must share their successor lists)")
     p = np.asarray(m.next_prob, np.float32)
     obs = np.asarray(m.observation, np.float32)
+    p_pat = np.asarray(pat.next_prob, np.float32)
+    obs_pat = np.asarray(pat.observation, np.float32)
+    if pattern is not None and (np.any((p > 0) & ~(p_pat > 0)) or
+                                np.any((obs > 0) & ~(obs_pat > 0))):
+        raise ModelError("prepare: the model has positive entries where the pattern has none")
     a_n, x_n, y_n, k_n = p.shape
-    live = p > 0
+    live = p_pat > 0
     # reach[x, x']: some action moves x to x' with positive probability.
     reach = np.zeros((x_n, x_n), dtype=bool)
     xi = np.broadcast_to(np.arange(x_n)[None, :, None, None], p.shape)
@@ -116,7 +151,9 @@ def prepare(model) -> Prepared:
     group = np.where(live, np.take_along_axis(first_rank, first_idx, -1), 0).astype(np.int32)
     num_groups = max(int(first.sum(-1).max(initial=1)), 1)
     singleton = bool((same.sum(-1) <= 1).all())
-    prob_obs = p[..., None] * obs[np.arange(a_n)[:, None, None, None], nx, ny]  # [A,X,Y,K,O]
+    a_ix = np.arange(a_n)[:, None, None, None]
+    prob_obs = p[..., None] * obs[a_ix, nx, ny]                               # [A,X,Y,K,O]
+    prob_obs_pat = p_pat[..., None] * obs_pat[a_ix, nx, ny]
     dense = x_n == 1 and a_n * y_n * y_n <= DENSE_MAX
     if dense:
         dense_t = np.zeros((a_n, y_n, y_n), np.float32)
@@ -126,8 +163,8 @@ def prepare(model) -> Prepared:
         dense_o = obs[:, 0]
     else:
         dense_t = dense_o = np.zeros((1, 1, 1), np.float32)
-    live_x, live_j, prob_live = _live_successors(prob_obs, branch, succ, dense)
-    static_a, rows_x = _static_actions(nx, ny, p)
+    live_x, live_j, prob_live = _live_successors(prob_obs_pat, branch, succ, dense, prob_obs)
+    static_a, rows_x = _static_actions(nx, ny, p_pat)
     other_a = tuple(a for a in range(a_n) if a not in static_a)
     sa = list(static_a)
     rows_p = np.ascontiguousarray(p[sa].transpose(0, 1, 3, 2))             # [S, X, K, Y]
@@ -143,7 +180,7 @@ def prepare(model) -> Prepared:
         initial_x=jnp.asarray(m.initial_x, jnp.float32),
         initial_y=jnp.asarray(m.initial_y, jnp.float32), dense_t=jnp.asarray(dense_t),
         dense_o=jnp.asarray(dense_o), live_x=jnp.asarray(live_x), live_j=jnp.asarray(live_j),
-        prob_live=jnp.asarray(prob_live), discount=float(m.discount),
+        prob_live=jnp.asarray(prob_live), discount=jnp.asarray(gamma, jnp.float32),
         num_groups=num_groups, singleton_groups=singleton, dense=dense,
         tier_owner=tuple(jnp.asarray(t) for t in tier_owner),
         tier_rows=tuple(jnp.asarray(t) for t in tier_rows), rows_x=jnp.asarray(rows_x),
@@ -213,13 +250,48 @@ def _owner_tiers(live_j: np.ndarray, ok: np.ndarray, succ: np.ndarray):
     return owners, rows
 
 
-def _live_successors(prob_obs: np.ndarray, branch: np.ndarray, succ: np.ndarray, dense: bool):
+def prepare_batch(models) -> Prepared:
+    """Stack M same-shape variants (differing in rewards, probabilities, discount, initial
+    belief) into one Prepared whose float leaves lead with M and whose index tables, built once
+    from the union of the variants' positive entries, are shared (`batch_axes`)."""
+    models = [as_momdp(m) for m in models]
+    if not models:
+        raise ModelError("prepare_batch: no models given")
+    first = models[0]
+    for i, m in enumerate(models):
+        for name in ("next_x", "next_y", "next_prob", "observation", "reward", "initial_y"):
+            if np.shape(getattr(m, name)) != np.shape(getattr(first, name)):
+                raise ModelError(f"prepare_batch: variant {i} has {name} of shape "
+                                 f"{np.shape(getattr(m, name))}, variant 0 "
+                                 f"{np.shape(getattr(first, name))}")
+        if not (np.array_equal(np.asarray(m.next_x), np.asarray(first.next_x)) and
+                np.array_equal(np.asarray(m.next_y), np.asarray(first.next_y))):
+            raise ModelError(f"prepare_batch: variant {i}'s successor lists (next_x / next_y) "
+                             "differ from variant 0's")
+    union = first.replace(
+        next_prob=np.mean([np.asarray(m.next_prob, np.float64) for m in models], 0),
+        observation=np.mean([np.asarray(m.observation, np.float64) for m in models], 0))
+    parts = [prepare(m, pattern=union) for m in models]
+    axes = batch_axes(parts[0])
+    leaves, treedef = jax.tree_util.tree_flatten(parts[0])
+    ax = treedef.flatten_up_to(axes)
+    cols = [jax.tree_util.tree_flatten(p)[0] for p in parts]
+    stacked = [l if a is None else jnp.stack([c[i] for c in cols])
+               for i, (l, a) in enumerate(zip(leaves, ax))]
+    return jax.tree_util.tree_unflatten(treedef, stacked)
+
+
+def _live_successors(prob_obs: np.ndarray, branch: np.ndarray, succ: np.ndarray, dense: bool,
+                     values: np.ndarray = None):
     """The successor pairs (x', o) that each (x, a) reaches with positive probability from some y.
 
     A backup at (x, b) only needs these L rows per action instead of all J x O pairs (Tag with
     the robot observed: L = 3 of J x O = 150; RockSample: 2 of 12). Returns live_x [X, A, L] (x' of
     each pair, x itself for padding), live_j [X, A, L] (its position in succ[x]) and prob_live [A, X, Y, K, L] (prob_obs of slot k towards
-    pair l; zero for padding). The dense path (X = 1) keeps all O observations as its rows."""
+    pair l; zero for padding). The dense path (X = 1) keeps all O observations as its rows.
+    The pairs come from the positive entries of prob_obs; prob_live holds `values` (default
+    prob_obs), which must be zero wherever prob_obs is."""
+    values = prob_obs if values is None else values
     a_n, x_n, y_n, k_n, o_n = prob_obs.shape
     j_n = succ.shape[1]
     if dense:
@@ -234,7 +306,7 @@ def _live_successors(prob_obs: np.ndarray, branch: np.ndarray, succ: np.ndarray,
     live_j, live_o = order // o_n, order % o_n
     live_x = np.where(ok, succ[np.arange(x_n)[None, :, None], live_j],
                       np.arange(x_n)[None, :, None]).transpose(1, 0, 2)      # [X, A, L]
-    po = np.take_along_axis(prob_obs, np.broadcast_to(
+    po = np.take_along_axis(values, np.broadcast_to(
         live_o[:, :, None, None, :], (a_n, x_n, y_n, k_n, l_n)), -1)        # [A, X, Y, K, L]
     hit = branch[..., None] == live_j[:, :, None, None, :]
     prob_live = np.where(hit & ok[:, :, None, None, :], po, 0.0).astype(np.float32)
@@ -276,12 +348,16 @@ def max_over_actions(q: Array) -> Array:
 
 
 def _iterate(step, init, scale, max_iters, discount, every: int = 8):
+    """Iterate `step` from `init` until converged or `max_iters` (may be traced) steps.
+    -> (q, converged [] bool)."""
     # A contraction's distance to its fixed point is at most delta / (1 - discount): stop when
     # that is below BOUND_ITER_RTOL * scale. delta is measured on every `every`-th step only
     # (the full reduction costs about as much as a RockSample_11_11 step).
+    tol = BOUND_ITER_RTOL * scale * (1.0 - discount)
+
     def cond(c):
         i, _, delta = c
-        return (i < max_iters) & (delta > BOUND_ITER_RTOL * scale * (1.0 - discount))
+        return (i < max_iters) & (delta > tol)
 
     def body(c):
         i, q, _ = c
@@ -289,42 +365,25 @@ def _iterate(step, init, scale, max_iters, discount, every: int = 8):
         q2 = step(q)
         return i + every, q2, jnp.max(jnp.abs(q2 - q))
 
-    _, q, _ = jax.lax.while_loop(cond, body, (0, init, jnp.asarray(jnp.inf, init.dtype)))
-    return q
+    _, q, delta = jax.lax.while_loop(cond, body, (0, init, jnp.asarray(jnp.inf, init.dtype)))
+    return q, delta <= tol
 
 
-@partial(jax.jit, static_argnames=("max_iters",))
-def blind_lower(pm: Prepared, max_iters: int = BOUND_MAX_ITERS) -> Array:
-    """Value of each blind policy "always a": alpha[a] = R_a + discount T_a alpha[a]. -> [A, X, Y].
-
-    Iterated up from min(R) / (1 - discount), so each iterate is a lower bound of the policy value.
-    """
-    init = jnp.full(pm.reward.shape, jnp.min(pm.reward) / (1.0 - pm.discount))
-
-    def step(q):
-        return pm.reward + pm.discount * _expect_next(pm, q)
-
-    return _iterate(step, init, _value_scale(pm), max_iters, pm.discount)
+def _blind_step(pm: Prepared):
+    return lambda q: pm.reward + pm.discount * _expect_next(pm, q)
 
 
-@partial(jax.jit, static_argnames=("max_iters",))
-def fib_upper(pm: Prepared, max_iters: int = BOUND_MAX_ITERS) -> Array:
-    """Fast informed bound Q-values [A, X, Y] (Hauskrecht 2000), observation = (x', o).
+def _qmdp_step(pm: Prepared):
+    return lambda q: pm.reward + pm.discount * _expect_next(pm, max_over_actions(q))
 
-    Q(a, s) = R(a, s) + discount sum_{x', o} max_a' sum_{slots to x'} p(s'|s,a) p(o|a,s') Q(a', s').
-    When every (x', o) group of a row has a single slot the max moves inside and FIB equals QMDP,
-    which is computed directly (RockSample: deterministic moves, K = 1).
-    """
+
+def _fib_step(pm: Prepared):
+    """The FIB operator on Q [A, X, Y] (QMDP's when every (x', o) group has one slot)."""
     a_n, x_n, y_n = pm.reward.shape
-    init = jnp.full(pm.reward.shape, jnp.max(pm.reward) / (1.0 - pm.discount))
-    scale = _value_scale(pm)
-    idx = pm.next_x * y_n + pm.next_y                                         # [A, X, Y, K]
     if pm.singleton_groups:
-        def step(q):
-            return pm.reward + pm.discount * _expect_next(pm, max_over_actions(q))
-        return _iterate(step, init, scale, max_iters, pm.discount)
-
+        return _qmdp_step(pm)
     if not pm.dense:
+        idx = pm.next_x * y_n + pm.next_y                                     # [A, X, Y, K]
         # The live (x', o) pairs of each (x, a) are FIB's groups: L of them instead of G x O
         # (TagAvoid as blocks: 18 s -> under a second).
         def step_live(q):
@@ -335,7 +394,7 @@ def fib_upper(pm: Prepared, max_iters: int = BOUND_MAX_ITERS) -> Array:
                                      jnp.full(pm.prob_live.shape[:3] + pm.prob_live.shape[-1:],
                                               -jnp.inf))
             return pm.reward + pm.discount * jnp.sum(best, axis=-1)
-        return _iterate(step_live, init, scale, max_iters, pm.discount)
+        return step_live
 
     onehot = jax.nn.one_hot(pm.group, pm.num_groups, dtype=pm.prob_obs.dtype)  # [A,X,Y,K,G]
 
@@ -349,8 +408,44 @@ def fib_upper(pm: Prepared, max_iters: int = BOUND_MAX_ITERS) -> Array:
                                                                     pm.prob_obs.shape[-1]), -jnp.inf))
         # Groups/observations that never occur have all-zero weights, hence best 0: harmless.
         return pm.reward + pm.discount * jnp.sum(best, axis=(-2, -1))
+    return step
 
-    return _iterate(step, init, scale, max_iters, pm.discount)
+
+_STEPS = {"blind": _blind_step, "qmdp": _qmdp_step, "fib": _fib_step}
+
+
+def bound_start(pm: Prepared, kind: str) -> Array:
+    """The trivially valid start of a bound iteration: R_min / (1 - discount) for the blind
+    (lower) bound, R_max / (1 - discount) for QMDP and FIB (upper). -> [A, X, Y]"""
+    r = jnp.min(pm.reward) if kind == "blind" else jnp.max(pm.reward)
+    return jnp.full(pm.reward.shape, r / (1.0 - pm.discount))
+
+
+@partial(jax.jit, static_argnames=("kind",))
+def bound_iterations(pm: Prepared, q: Array, max_iters: Array, *, kind: str):
+    """Continue a bound iteration ("blind", "qmdp" or "fib") from q [A, X, Y] for at most
+    max_iters steps -> (q, converged). The operators are monotone and q starts from a valid
+    bound (`bound_start`, or for FIB the QMDP bound, which FIB's operator only lowers), so every
+    iterate is a valid bound: a caller short of time may stop after any call."""
+    return _iterate(_STEPS[kind](pm), q, _value_scale(pm), max_iters, pm.discount)
+
+
+def blind_lower(pm: Prepared, max_iters: int = BOUND_MAX_ITERS) -> Array:
+    """Value of each blind policy "always a": alpha[a] = R_a + discount T_a alpha[a]. -> [A, X, Y].
+
+    Iterated up from min(R) / (1 - discount), so each iterate is a lower bound of the policy value.
+    """
+    return bound_iterations(pm, bound_start(pm, "blind"), max_iters, kind="blind")[0]
+
+
+def fib_upper(pm: Prepared, max_iters: int = BOUND_MAX_ITERS) -> Array:
+    """Fast informed bound Q-values [A, X, Y] (Hauskrecht 2000), observation = (x', o).
+
+    Q(a, s) = R(a, s) + discount sum_{x', o} max_a' sum_{slots to x'} p(s'|s,a) p(o|a,s') Q(a', s').
+    When every (x', o) group of a row has a single slot the max moves inside and FIB equals QMDP,
+    which is computed directly (RockSample: deterministic moves, K = 1).
+    """
+    return bound_iterations(pm, bound_start(pm, "fib"), max_iters, kind="fib")[0]
 
 
 # ----------------------------------------------------------------------------------------------

@@ -4,12 +4,23 @@ Lower bound: alpha vectors, each owned by one observed value x (vector length Y,
 Upper bound: fast-informed-bound corner values plus a sawtooth point set, also per x.
 Sampling: batches of B forward trials from b0, guided by the bounds (action by upper bound,
 (x', o) by weighted excess gap), then point-based backups of both bounds back along the trial
-paths. One forward + backward round over B trials is one jitted call; the host loop between
-rounds checks time and the gap at b0, reports progress, prunes and grows the buffers.
+paths.
 
-Axis glossary: A actions, X observed values, Y hidden values, K successor slots, O observations,
-J distinct successor x' of one x, N alpha-vector capacity, C per-owner vector capacity,
-M point capacity, P per-owner point capacity, B trials / belief points, T depth.
+The algorithm is a few pure functions (optax-style pairs, config as a static argument):
+
+    prepared = prepare(model)                          # index tables, device arrays
+    state = init(prepared, config)                     # blind / FIB bounds, buffers
+    state, info = step(prepared, state, key, config)   # one forward + backward round (jit, vmap)
+    lower, upper = bounds_at_start(prepared, state)    # the bounds at b0
+    alphas = export(prepared, state)                   # AlphaVectors (lower bound / policy)
+
+`solve` is the anytime host driver of them (clock, buffer growth and pruning, export);
+`solve_batch` (avr.pomdp.solve_batch) drives vmap(step) over stacked variants inside one graph.
+
+Axis glossary (docs/axes.md): A actions, X observed values, Y hidden values, K successor slots,
+O observations, J distinct successor x' of one x, L live pairs (x', o) of one (x, a), N alpha
+vectors (also the length of each owner's index table), U upper-bound points (likewise), B trials,
+T trial depth, R start nodes (or the A * L rows of one backup), G rows of one owner's tier.
 
 Flat POMDPs whose reachable beliefs always live inside one block of states (RockSample: the robot
 position is never uncertain; Tag: likewise) are solved as the equivalent MOMDP found by
@@ -17,97 +28,164 @@ position is never uncertain; Tag: likewise) are solved as the equivalent MOMDP f
 """
 from __future__ import annotations
 
+import atexit
+import dataclasses
+import math
 import os
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from functools import partial
-from typing import Callable, Optional
+from typing import Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from avr.pomdp.bounds import Prepared, blind_lower, fib_upper, merge_actions, prepare
+from avr.pomdp.bounds import (Prepared, bound_iterations, bound_start, merge_actions, prepare,
+                              BOUND_MAX_ITERS)
 from avr.pomdp.model import AlphaVectors, MOMDP, POMDP, ModelError, as_momdp
 
 Array = jax.Array
 
-# Trials per jitted round and their depth limit (static shapes; a round must stay well under a
-# second on a CPU so that the timeout is honoured).
-DEFAULT_TRIALS = 8
-DEFAULT_DEPTH = 64
-# Target gap of a trial = KAPPA * (current gap at b0), times a random factor in [KAPPA_SPREAD, 1]
-# per trial so that concurrent trials stop at different depths (SARSOP/HSVI: eps gamma^-t).
-KAPPA = 0.02
-# Probability per step that a trial other than the first takes a random plausible action.
-EXPLORE = 0.2
-KAPPA_SPREAD = 0.2
-# A backup is stored only if it moves the bound at its point by more than this times the value
-# scale (R_max - R_min) / (1 - discount) (a few f32 ulps of the largest values).
-IMPROVE_RTOL = 1e-8
-# Initial capacities (grown by doubling) and the fill ratio that triggers pruning / growth.
-INIT_VECTORS = 2048
-INIT_POINTS = 4096
-# Buffers start as large as this many bytes allow (up to MAX_*): a round costs what is stored,
-# not what is allocated, while growing a buffer recompiles the round (seconds on a CPU).
-BUFFER_BYTES = 1 << 28
-MAX_VECTORS = 1 << 15
-MAX_POINTS = 1 << 16
-# Rows per step of the chunked loops over stored vectors / points (capacities are multiples).
-CHUNK = 32
-FILL_RATIO = 0.75
-# Upper-bound points are capped (OWNER_POINTS per owner) whenever the number of vectors or
-# points has grown PRUNE_GROWTH-fold since the last time (and exceeds PRUNE_MIN): a backup's
-# cost is linear in the number of stored points. Vectors are pruned only when their buffer fills.
-PRUNE_GROWTH = 1.5
-PRUNE_MIN = 64
-# A backup evaluates the sawtooth upper bound at its SAW_ROWS most probable successors (x', o)
-# only, and the cheaper corner interpolation at the others (Hallway: 32 of 105 rows).
-SAW_ROWS = 32
-# ... unless the rows grouped by owner (`bounds._owner_tiers`) number at most TIER_SAW_ROWS:
-# then the sawtooth runs at every row, reading each owner's points once (RockSample: 24 + 5).
-TIER_SAW_ROWS = 64
-# Upper-bound points kept per owner when pruning (0: no limit): OWNER_POINTS, but no more than
-# OWNER_POINT_ENTRIES / Y (at least OWNER_POINTS_MIN), since a sawtooth row costs points x Y.
-# RockSample_7_8.pomdpx (Y = 256): 256 points a owner gave 10 rounds in 60 s and 20.36-20.82;
-# 64 gave 15 rounds and 21.04.
-OWNER_POINTS = 256
-OWNER_POINT_ENTRIES = 1 << 14
-OWNER_POINTS_MIN = 32
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """Every knob of the solver. Frozen and hashable: a static argument of the jitted round, so
+    changing a field recompiles (nothing is read from module state at trace time)."""
+    # Trials per round (B) and the trial depth T. depth None: from the discount (`trial_depth`):
+    # at least min_depth, enough that discount^T <= horizon_tail, at most max_depth.
+    trials: int = 8
+    depth: Optional[int] = None
+    min_depth: int = 64
+    max_depth: int = 4096
+    horizon_tail: float = 0.05
+    # Target gap of a trial = kappa * (current gap at b0), times a random factor in
+    # [kappa_spread, 1] per trial so that concurrent trials stop at different depths
+    # (SARSOP/HSVI: a trial stops at depth t where the gap is below eps discount^-t).
+    kappa: float = 0.02
+    kappa_spread: float = 0.2
+    # Probability per step that a trial other than the first takes a random plausible action.
+    explore: float = 0.2
+    # A backup is stored only if it moves the bound at its point by more than this times the
+    # value scale (R_max - R_min) / (1 - discount) (a few f32 ulps of the largest values).
+    improve_rtol: float = 1e-8
+    # Initial capacities (grown by doubling) and the fill ratio that triggers pruning / growth.
+    # Buffers start as large as buffer_bytes allow (up to max_*): a round costs what is stored,
+    # not what is allocated, while growing a buffer recompiles the round.
+    init_vectors: int = 2048
+    init_points: int = 4096
+    buffer_bytes: int = 1 << 28
+    max_vectors: int = 1 << 15
+    max_points: int = 1 << 16
+    fill_ratio: float = 0.75
+    # Rows per step of the chunked loops over stored vectors / points.
+    chunk: int = 32
+    # Upper-bound points are capped (owner_points per owner) whenever the number of vectors or
+    # points has grown prune_growth-fold since the last time (and exceeds prune_min): a backup's
+    # cost is linear in the number of stored points. Vectors are pruned only when full.
+    prune_growth: float = 1.5
+    prune_min: int = 64
+    # A backup evaluates the sawtooth at its saw_rows most probable successors (x', o) only,
+    # the cheaper corner interpolation at the others (Hallway: 32 of 105 rows) ...
+    saw_rows: int = 32
+    # ... unless the rows grouped by owner number at most tier_saw_rows: then at every row.
+    tier_saw_rows: int = 64
+    # Upper-bound points kept per owner when capping (0: no limit): owner_points, but no more
+    # than owner_point_entries / Y (at least owner_points_min): a sawtooth row costs points x Y.
+    owner_points: int = 256
+    owner_point_entries: int = 1 << 14
+    owner_points_min: int = 32
+    # A flat POMDP is solved as the MOMDP of its observed blocks when the largest block is at
+    # least this many times smaller than the state space.
+    block_gain: int = 4
+    # Setup (blind and upper bound iterations) may use this share of the timeout; past it the
+    # iterations stop early (every iterate is a valid bound).
+    setup_share: float = 0.5
+    # Exported policies keep only the vectors best at some stored witness belief.
+    compact_export: bool = True
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if f.name == "depth":
+                if v is not None and (not isinstance(v, int) or v < 1):
+                    raise ValueError(f"SolverConfig.depth must be None or an int >= 1, got {v!r}")
+            elif isinstance(v, bool):
+                continue
+            elif isinstance(v, (int, float)) and (v < 0 or not math.isfinite(v)):
+                raise ValueError(f"SolverConfig.{f.name} must be finite and >= 0, got {v!r}")
+        if self.trials < 1 or self.chunk < 1:
+            raise ValueError("SolverConfig.trials and .chunk must be >= 1")
+
+    def owner_point_cap(self, y_n: int) -> int:
+        """Upper-bound points kept per owner when capping (0: no limit)."""
+        if not self.owner_points:
+            return 0
+        return int(min(self.owner_points,
+                       max(self.owner_points_min, self.owner_point_entries // max(y_n, 1))))
 
 
-def _owner_points(y_n: int) -> int:
-    if not OWNER_POINTS:
-        return 0
-    return int(min(OWNER_POINTS, max(OWNER_POINTS_MIN, OWNER_POINT_ENTRIES // max(y_n, 1))))
-# A flat POMDP is solved as the MOMDP of its observed blocks when the largest block is at least
-# this many times smaller than the state space.
-BLOCK_GAIN = 4
+def trial_depth(config: SolverConfig, discount: float, y_n: int = 1) -> int:
+    """The trial depth T for a discount: config.depth if set, else the horizon at which
+    discount^T <= horizon_tail, within [min_depth, max_depth] and so that the trial paths
+    ([T, B, Y] floats) stay below 64 MB. A trial still stops earlier by SARSOP's gap criterion."""
+    if config.depth is not None:
+        return int(config.depth)
+    gamma = float(discount)
+    t = math.ceil(math.log(config.horizon_tail) / math.log(gamma)) if 0 < gamma < 1 else 1
+    room = max((1 << 24) // max(config.trials * y_n, 1), config.min_depth)
+    return int(max(config.min_depth, min(t, config.max_depth, room)))
+
+
+def _resolve(config: SolverConfig, discount: float, y_n: int) -> SolverConfig:
+    return dataclasses.replace(config, depth=trial_depth(config, discount, y_n))
 
 
 @struct.dataclass
-class Bounds:
-    """Solver state: the lower-bound alpha vectors and the upper-bound point set, per owner x."""
-    lv: Array        # [N, Y] alpha vector values
-    lb: Array        # [N, Y] belief each vector was created at (its pruning witness)
-    la: Array        # [N] int32 action
-    lown: Array      # [N] int32 owner x
-    ln: Array        # [] int32 used vectors
-    lidx: Array      # [X, C] int32 positions in lv of the vectors owned by x
-    lcnt: Array      # [X] int32
-    pb: Array        # [M, Y] normalised belief of each upper-bound point
-    pv: Array        # [M] upper bound there
-    pc: Array        # [M] pb . corner[owner]
-    pq: Array        # [M, Y] 1 / pb where pb > 0, else 0   (sawtooth ratio without a select:
-    pz: Array        # [M, Y] 0 where pb > 0, else +inf      min_y b(y) pq(y) + pz(y))
-    pown: Array      # [M] int32
-    pn: Array        # [] int32
-    pidx: Array      # [X, P] int32
-    pcnt: Array      # [X] int32
-    corner: Array    # [X, Y] upper bound at the corner beliefs (FIB)
-    overflow: Array  # [] bool: some insertion was dropped for lack of room
+class SolverState:
+    """Solver state: the lower-bound alpha vectors, the upper-bound point set (both per owner
+    x), the start nodes of the trials and the scalars a round needs."""
+    lower_values: Array     # [N, Y] alpha vector values
+    lower_beliefs: Array    # [N, Y] belief each vector was created at (its pruning witness)
+    lower_action: Array     # [N] int32 action
+    lower_owner: Array      # [N] int32 owner x
+    num_lower: Array        # [] int32 used vectors
+    lower_index: Array      # [X, N] int32 positions of the vectors owned by x ([1, 1] if X = 1)
+    lower_count: Array      # [X] int32 vectors owned by x
+    upper_beliefs: Array    # [U, Y] normalised belief of each upper-bound point
+    upper_values: Array     # [U] upper bound there
+    upper_corner: Array     # [U] upper_beliefs . corner[owner]
+    upper_inverse: Array    # [U, Y] 1 / belief where belief > 0, else 0   (sawtooth ratio without
+    upper_infinite: Array   # [U, Y] 0 where belief > 0, else +inf       a select: min b q + z)
+    upper_owner: Array      # [U] int32
+    num_upper: Array        # [] int32
+    upper_index: Array      # [X, U] int32 ([1, 1] if X = 1)
+    upper_count: Array      # [X] int32
+    corner: Array           # [X, Y] upper bound at the corner beliefs (FIB)
+    overflow: Array         # [] bool: some insertion was dropped for lack of room
+    start_x: Array          # [R] int32 start nodes of the trials: x ...
+    start_beliefs: Array    # [R, Y] ... and belief
+    start_weight: Array     # [R] p(x) of b0, or p(a, o | b0) of a root successor
+    start_action: Array     # [R] int32 root action leading to the node (root split), else -1
+    root_reward: Array      # [A] R(b0, a) of the flat b0 (root split), else 0
+    target_gap: Array       # [] the requested precision (trials aim no finer than half of it)
+    improve_tol: Array      # [] a backup is stored if it improves its bound by more than this
+
+    @property
+    def root_split(self) -> bool:
+        return bool(np.asarray(self.start_action)[0] >= 0)
+
+
+class StepInfo(NamedTuple):
+    """What one round reports: the bounds at b0 before it and the depth its trials reached."""
+    lower: Array      # []
+    upper: Array      # []
+    depth: Array      # [] int32
+    num_lower: Array  # [] int32 after the round
+    num_upper: Array  # [] int32
 
 
 @dataclass(frozen=True)
@@ -121,9 +199,9 @@ class SolveResult:
 
 
 # ----------------------------------------------------------------------------------------------
-# Bound evaluation over the used part of the buffers, in chunks of CHUNK rows: the cost follows
-# the number of stored vectors / points, not the buffer capacity, so buffers can be allocated
-# generously (no recompilation while they fill).
+# Bound evaluation over the used part of the buffers, in chunks of config.chunk rows: the cost
+# follows the number of stored vectors / points, not the buffer capacity, so buffers can be
+# allocated generously (no recompilation while they fill).
 
 def _owner_rows(idx_table: Array, cnt: Array, owners: Array, total: Array, single_x: bool):
     """(index table, owners) for `_chunk_ids`, and the item count of each owner [J] int32."""
@@ -132,7 +210,7 @@ def _owner_rows(idx_table: Array, cnt: Array, owners: Array, total: Array, singl
     return (idx_table, owners), cnt[owners]
 
 
-def _chunk_ids(idx, start, size=CHUNK):
+def _chunk_ids(idx, start, size):
     """Buffer rows start .. start + size - 1 of each owner -> [J, size] (or [size] flat).
     Only the chunk is gathered, so per-owner capacities cost nothing until they are used."""
     if idx is None:
@@ -141,38 +219,40 @@ def _chunk_ids(idx, start, size=CHUNK):
     return table[owners[:, None], start + jnp.arange(size)[None, :]]
 
 
-def _point_chunk(y_n: int) -> int:
+def _point_chunk(chunk: int, y_n: int) -> int:
     """Points per sawtooth chunk: fewer for long beliefs, whose chunk is a [R, CH, Y] array and
     whose owners often hold only a few points (RockSample_11_11, Y = 2048: 4)."""
-    ch = CHUNK
+    ch = chunk
     while ch > 4 and ch * y_n > 8192:
         ch //= 2
     return ch
 
 
-def _lower_best(st: Bounds, owners: Array, rows: Array, row_owner: Array, single_x: bool):
+def _lower_best(cfg: SolverConfig, st: SolverState, owners: Array, rows: Array,
+                row_owner: Array, single_x: bool):
     """Best lower-bound vector of each row's owner. owners [J] (x values), rows [R, Y]
     (unnormalised), row_owner [R] in [0, J) -> value [R] (-inf if the owner has no vector),
-    index [R] into st.lv.
+    index [R] into lower_values.
 
-    Each chunk gathers CHUNK vectors per owner (not per row: many rows share an owner) and
-    scores all rows against all of them in one matrix product, then keeps each row's owner."""
-    idx, cnt = _owner_rows(st.lidx, st.lcnt, owners, st.ln, single_x)
-    n_chunks = (jnp.max(cnt) + CHUNK - 1) // CHUNK
+    Each chunk gathers CH vectors per owner (not per row: many rows share an owner) and scores
+    all rows against all of them in one matrix product, then keeps each row's owner."""
+    ch = cfg.chunk
+    idx, cnt = _owner_rows(st.lower_index, st.lower_count, owners, st.num_lower, single_x)
+    n_chunks = (jnp.max(cnt) + ch - 1) // ch
     r_n = rows.shape[0]
     cnt_r = cnt[row_owner]                                                     # [R]
 
     def body(i, carry):
         best, arg = carry
-        start = i * CHUNK
-        pos = jnp.arange(CHUNK) + start
+        start = i * ch
+        pos = jnp.arange(ch) + start
         if single_x:
-            vals = jax.lax.dynamic_slice_in_dim(st.lv, start, CHUNK, axis=0)     # [CH, Y]
+            vals = jax.lax.dynamic_slice_in_dim(st.lower_values, start, ch, axis=0)  # [CH, Y]
             s = rows @ vals.T                                                  # [R, CH]
-            ids = jnp.broadcast_to(pos, (r_n, CHUNK))
+            ids = jnp.broadcast_to(pos, (r_n, ch))
         else:
-            ids_j = _chunk_ids(idx, start, CHUNK)                              # [J, CH]
-            s_all = jnp.einsum("ry,jcy->rjc", rows, st.lv[ids_j])              # [R, J, CH]
+            ids_j = _chunk_ids(idx, start, ch)                                 # [J, CH]
+            s_all = jnp.einsum("ry,jcy->rjc", rows, st.lower_values[ids_j])    # [R, J, CH]
             s = jnp.take_along_axis(s_all, row_owner[:, None, None], axis=1)[:, 0]
             ids = ids_j[row_owner]                                             # [R, CH]
         s = jnp.where(pos[None] < cnt_r[:, None], s, -jnp.inf)
@@ -185,24 +265,25 @@ def _lower_best(st: Bounds, owners: Array, rows: Array, row_owner: Array, single
     return jax.lax.fori_loop(0, n_chunks, body, init)
 
 
-def _lower_tiers(st: Bounds, owners: Array, rows: Array, tiers):
+def _lower_tiers(cfg: SolverConfig, st: SolverState, owners: Array, rows: Array, tiers):
     """`_lower_best` with the rows grouped by owner (`bounds._owner_tiers`): each chunk of an
     owner's vectors is read once and scored against that owner's rows only, not all rows.
 
     owners [J'] (x values), rows [R', Y] (the last row is the zero pad row), tiers: per tier
-    size G, (owner positions [n], row indices [n, G]) -> value [R'], index [R'] into st.lv."""
-    idx, cnt = _owner_rows(st.lidx, st.lcnt, owners, st.ln, False)
-    n_chunks = (jnp.max(cnt) + CHUNK - 1) // CHUNK
+    size G, (owner positions [n], row indices [n, G]) -> value [R'], index [R']."""
+    ch = cfg.chunk
+    idx, cnt = _owner_rows(st.lower_index, st.lower_count, owners, st.num_lower, False)
+    n_chunks = (jnp.max(cnt) + ch - 1) // ch
     parts = [(rows[r_ix], o_ix, cnt[o_ix]) for o_ix, r_ix in tiers]            # [n, G, Y], [n], [n]
 
     def body(i, carry):
-        start = i * CHUNK
-        pos = jnp.arange(CHUNK) + start
-        ids_j = _chunk_ids(idx, start, CHUNK)                                  # [J', CH]
+        start = i * ch
+        pos = jnp.arange(ch) + start
+        ids_j = _chunk_ids(idx, start, ch)                                     # [J', CH]
         out = []
         for (tr, o_ix, c_ix), (best, arg) in zip(parts, carry):
             ids = ids_j[o_ix]                                                  # [n, CH]
-            s = jnp.einsum("ngy,ncy->ngc", tr, st.lv[ids])                     # [n, G, CH]
+            s = jnp.einsum("ngy,ncy->ngc", tr, st.lower_values[ids])           # [n, G, CH]
             s = jnp.where((pos[None] < c_ix[:, None])[:, None, :], s, -jnp.inf)
             k = jnp.argmax(s, axis=-1)                                         # [n, G]
             m = jnp.take_along_axis(s, k[..., None], -1)[..., 0]
@@ -218,10 +299,11 @@ def _lower_tiers(st: Bounds, owners: Array, rows: Array, tiers):
             _untier(tiers, [a for _, a in res], r_n, 0, jnp.int32))
 
 
-def _upper_saw_tiers(st: Bounds, owners: Array, rows: Array, tiers):
-    """`_upper_saw` with the rows grouped by owner: owners [J'], rows [R', Y] -> [R']."""
-    idx, cnt = _owner_rows(st.pidx, st.pcnt, owners, st.pn, False)
-    ch = _point_chunk(rows.shape[-1])
+def _upper_saw_tiers(cfg: SolverConfig, st: SolverState, owners: Array, rows: Array, tiers):
+    """`_upper_saw` with the rows grouped by owner: owners [J'], rows [R', Y] -> [R'] (the
+    sawtooth's correction to the corner interpolation, <= 0)."""
+    idx, cnt = _owner_rows(st.upper_index, st.upper_count, owners, st.num_upper, False)
+    ch = _point_chunk(cfg.chunk, rows.shape[-1])
     n_chunks = (jnp.max(cnt) + ch - 1) // ch
     parts = [(rows[r_ix], o_ix, cnt[o_ix]) for o_ix, r_ix in tiers]
 
@@ -232,9 +314,9 @@ def _upper_saw_tiers(st: Bounds, owners: Array, rows: Array, tiers):
         out = []
         for (tr, o_ix, c_ix), low in zip(parts, carry):
             ids = ids_j[o_ix]                                                  # [n, CH]
-            ratio = jnp.min(tr[:, :, None, :] * st.pq[ids][:, None] + st.pz[ids][:, None],
-                            axis=-1)                                           # [n, G, CH]
-            gain = (st.pv[ids] - st.pc[ids])[:, None, :]                       # [n, 1, CH]
+            ratio = jnp.min(tr[:, :, None, :] * st.upper_inverse[ids][:, None]
+                            + st.upper_infinite[ids][:, None], axis=-1)        # [n, G, CH]
+            gain = (st.upper_values[ids] - st.upper_corner[ids])[:, None, :]   # [n, 1, CH]
             ok = (pos[None] < c_ix[:, None])[:, None, :]
             term = jnp.where(ok & jnp.isfinite(ratio), ratio * gain, 0.0)
             out.append(jnp.minimum(low, jnp.min(term, axis=-1)))
@@ -253,14 +335,15 @@ def _untier(tiers, per_tier, size: int, fill, dtype):
         jnp.concatenate([v.reshape(-1) for v in per_tier]))
 
 
-def _upper_saw(st: Bounds, owners: Array, rows: Array, row_owner: Array, single_x: bool):
+def _upper_saw(cfg: SolverConfig, st: SolverState, owners: Array, rows: Array, row_owner: Array,
+               single_x: bool):
     """Sawtooth upper bound (Hauskrecht 2000) of each row's owner at the unnormalised row.
 
     owners [J], rows [R, Y], row_owner [R] in [0, J) -> [R]. Homogeneous of degree 1 in the row:
     UB(b) = b . corner + min(0, min_i phi_i (v_i - p_i . corner)), phi_i = min_{p_i(y) > 0} b(y) / p_i(y).
     """
-    idx, cnt = _owner_rows(st.pidx, st.pcnt, owners, st.pn, single_x)
-    ch = _point_chunk(rows.shape[-1])
+    idx, cnt = _owner_rows(st.upper_index, st.upper_count, owners, st.num_upper, single_x)
+    ch = _point_chunk(cfg.chunk, rows.shape[-1])
     n_chunks = (jnp.max(cnt) + ch - 1) // ch
     cnt_r = cnt[row_owner]
     base = jnp.sum(rows * st.corner[owners][row_owner], -1)                    # [R]
@@ -270,11 +353,13 @@ def _upper_saw(st: Bounds, owners: Array, rows: Array, row_owner: Array, single_
         pos = jnp.arange(ch) + start
         if single_x:
             sl = lambda a: jax.lax.dynamic_slice_in_dim(a, start, ch, axis=0)
-            pq, pz, gain = sl(st.pq)[None], sl(st.pz)[None], (sl(st.pv) - sl(st.pc))[None]
+            pq, pz = sl(st.upper_inverse)[None], sl(st.upper_infinite)[None]
+            gain = (sl(st.upper_values) - sl(st.upper_corner))[None]
         else:   # gather per owner, then pick each row's owner from the small chunk
             ids_j = _chunk_ids(idx, start, ch)                                 # [J, CH]
-            pq, pz = st.pq[ids_j][row_owner], st.pz[ids_j][row_owner]          # [R, CH, Y]
-            gain = (st.pv[ids_j] - st.pc[ids_j])[row_owner]                    # [R, CH]
+            pq = st.upper_inverse[ids_j][row_owner]                            # [R, CH, Y]
+            pz = st.upper_infinite[ids_j][row_owner]
+            gain = (st.upper_values[ids_j] - st.upper_corner[ids_j])[row_owner]  # [R, CH]
         ratio = jnp.min(rows[:, None, :] * pq + pz, axis=-1)                   # [R, CH]
         ok = pos[None] < cnt_r[:, None]
         # Dropping a point only loosens the bound, so non-finite terms are skipped, not kept.
@@ -288,7 +373,24 @@ def _upper_saw(st: Bounds, owners: Array, rows: Array, row_owner: Array, single_
 # ----------------------------------------------------------------------------------------------
 # The backup kernel at one belief point.
 
-def _backup_point(pm: Prepared, st: Bounds, x: Array, belief: Array, single_x: bool):
+class Backup(NamedTuple):
+    """One point's Bellman backup of both bounds, and its successors for sampling."""
+    successors: Array      # [A, L, Y] unnormalised successor beliefs tau(a, l)
+    succ_prob: Array       # [A, L] p(x'_l, o_l | x, b, a)
+    succ_lower: Array      # [A, L] lower bound at each successor (0 where p = 0)
+    succ_upper: Array      # [A, L] upper bound there
+    q_lower: Array         # [A]
+    q_upper: Array         # [A]
+    new_vector: Array      # [Y] the backed-up vector of the best lower action
+    new_action: Array      # [] int32
+    new_lower: Array       # [] its value at the belief
+    new_upper: Array       # [] max_a q_upper
+    lower_here: Array      # [] the current bounds at the belief
+    upper_here: Array      # []
+
+
+def _backup_point(pm: Prepared, st: SolverState, x: Array, belief: Array, single_x: bool,
+                  cfg: SolverConfig = SolverConfig()) -> Backup:
     """Bellman backup of both bounds at (x, belief [Y]); also the successor data for sampling.
 
     Successors are the L live (x', o) pairs of each action (`Prepared.live_x`), so a backup
@@ -305,13 +407,13 @@ def _backup_point(pm: Prepared, st: Bounds, x: Array, belief: Array, single_x: b
     else:          # static-y actions: elementwise; the others: a scatter over their slots
         parts = []
         if pm.static_a:
-            parts.append(belief[None, None, :] * pm.pl_rows[:, x])            # [S, L, Y]
+            parts.append(belief[None, None, :] * pm.pl_rows[:, x])            # [A_s, L, Y]
         if pm.other_a:
             oa = np.asarray(pm.other_a)
             n_a = len(oa)
-            pl = pm.prob_live[oa, x]                                        # [N, Y, K, L]
-            ny = pm.next_y[oa, x]                                           # [N, Y, K]
-            w = belief[None, :, None, None] * pl                            # [N, Y, K, L]
+            pl = pm.prob_live[oa, x]                                        # [A_o, Y, K, L]
+            ny = pm.next_y[oa, x]                                           # [A_o, Y, K]
+            w = belief[None, :, None, None] * pl                            # [A_o, Y, K, L]
             flat = (jnp.arange(n_a)[:, None, None, None] * l_n + l_ix) * y_n + ny[..., None]
             t_n = jnp.zeros(n_a * l_n * y_n, belief.dtype).at[flat.reshape(-1)].add(w.reshape(-1))
             parts.append(t_n.reshape(n_a, l_n, y_n))
@@ -337,15 +439,13 @@ def _backup_point(pm: Prepared, st: Bounds, x: Array, belief: Array, single_x: b
 
     # Lower bound: best vector of owner x'_l for each successor.
     if tiered:
-        lo_all, idx_all = _lower_tiers(st, own_all, rows_pad, tiers)
-        lo_val, lb_here, lo_idx = lo_all[:r_n], lo_all[r_n], idx_all[:r_n]
+        lo_all, idx_all = _lower_tiers(cfg, st, own_all, rows_pad, tiers)
     else:
-        lo_all, idx_all = _lower_best(st, own_all, rows_all, row_own, single_x)
-        lo_val, lb_here = lo_all[:r_n], lo_all[r_n]
-        lo_idx = idx_all[:r_n]
+        lo_all, idx_all = _lower_best(cfg, st, own_all, rows_all, row_own, single_x)
+    lo_val, lb_here, lo_idx = lo_all[:r_n], lo_all[r_n], idx_all[:r_n]
     lo_succ = jnp.where(live, lo_val.reshape(a_n, l_n), 0.0)
     lo_idx = lo_idx.reshape(a_n, l_n)
-    chosen = st.lv[lo_idx]                                                  # [A, L, Y]
+    chosen = st.lower_values[lo_idx]                                        # [A, L, Y]
     reward = pm.reward[:, x]                                                # [A, Y]
     if pm.dense:   # g[a, y] = R + gamma sum_y' T[a, y, y'] sum_o O[a, y', o] chosen[a, o, y']
         back = jnp.einsum("azo,aoz->az", pm.dense_o, chosen)                # [A, Y']
@@ -357,36 +457,37 @@ def _backup_point(pm: Prepared, st: Bounds, x: Array, belief: Array, single_x: b
             parts.append(jax.lax.fori_loop(1, l_n, lambda l, acc: acc + w[:, l], w[:, 0]))
         if pm.other_a:
             n_ix = jnp.arange(len(pm.other_a))[:, None, None, None]
-            nxt = chosen[oa][n_ix, l_ix, ny[..., None]]                      # [N, Y, K, L]
-            parts.append(jnp.sum(pl * nxt, axis=(-2, -1)))                  # [N, Y]
+            nxt = chosen[oa][n_ix, l_ix, ny[..., None]]                      # [A_o, Y, K, L]
+            parts.append(jnp.sum(pl * nxt, axis=(-2, -1)))                  # [A_o, Y]
         back = merge_actions(pm, parts)  # [A, Y]
         g = reward + gamma * back
     rb = reward @ belief                                                    # [A]
     q_low = rb + gamma * lo_succ.sum(axis=-1)
     a_low = jnp.argmax(q_low)
 
-    # Upper bound: sawtooth at the SAW_ROWS heaviest successors (and the node itself), the
+    # Upper bound: sawtooth at the saw_rows heaviest successors (and the node itself), the
     # corner interpolation b . corner (itself a valid upper bound, the sawtooth only lowers it)
     # at the others, so that a backup's sawtooth cost does not scale with A * L.
     corner_val = jnp.sum(rows * st.corner[own_all][row_own[:r_n]], -1)      # [R]
-    if tiered and t_rows <= TIER_SAW_ROWS:
-        saw = _upper_saw_tiers(st, own_all, rows_pad, tiers)                 # [R+2]
+    if tiered and t_rows <= cfg.tier_saw_rows:
+        saw = _upper_saw_tiers(cfg, st, own_all, rows_pad, tiers)            # [R+2]
         ub_val = corner_val + saw[:r_n]
         ub_here = belief @ st.corner[x] + saw[r_n]
-    elif SAW_ROWS < r_n:
-        _, top = jax.lax.top_k(psucc.reshape(-1), SAW_ROWS)                 # [S]
-        sel = jnp.concatenate([top, jnp.asarray([r_n], top.dtype)])         # [S+1] (+ node)
-        saw = _upper_saw(st, own_all, rows_all[sel], row_own[sel], single_x)
+    elif cfg.saw_rows < r_n:
+        _, top = jax.lax.top_k(psucc.reshape(-1), cfg.saw_rows)             # [SR]
+        sel = jnp.concatenate([top, jnp.asarray([r_n], top.dtype)])         # [SR+1] (+ node)
+        saw = _upper_saw(cfg, st, own_all, rows_all[sel], row_own[sel], single_x)
         ub_val = corner_val.at[top].set(saw[:-1])
         ub_here = saw[-1]
     else:
-        saw = _upper_saw(st, own_all, rows_all, row_own, single_x)
+        saw = _upper_saw(cfg, st, own_all, rows_all, row_own, single_x)
         ub_val, ub_here = saw[:r_n], saw[r_n]
     ub_succ = jnp.where(live, ub_val.reshape(a_n, l_n), 0.0)
     q_up = rb + gamma * ub_succ.sum(axis=-1)
-    return dict(tau=tau, psucc=psucc, lo_succ=lo_succ, ub_succ=ub_succ, q_low=q_low, q_up=q_up,
-                new_vec=g[a_low], new_act=a_low.astype(jnp.int32), new_low=q_low[a_low],
-                new_up=jnp.max(q_up), lb_here=lb_here, ub_here=ub_here)
+    return Backup(successors=tau, succ_prob=psucc, succ_lower=lo_succ, succ_upper=ub_succ,
+                  q_lower=q_low, q_upper=q_up, new_vector=g[a_low],
+                  new_action=a_low.astype(jnp.int32), new_lower=q_low[a_low],
+                  new_upper=jnp.max(q_up), lower_here=lb_here, upper_here=ub_here)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -413,23 +514,24 @@ def _dedupe(x, beliefs, ok):
     return ok & ~jnp.any(same & earlier & ok[None, :], axis=1)
 
 
-def _insert_vectors(st: Bounds, vec, belief, act, owner, ok):
-    n_cap, c_cap = st.lv.shape[0], st.lidx.shape[1]
-    if st.lidx.shape[0] == 1:   # X = 1: the flat buffer is the owner's list (lidx unused)
+def _insert_vectors(st: SolverState, vec, belief, act, owner, ok) -> SolverState:
+    n_cap, c_cap = st.lower_values.shape[0], st.lower_index.shape[1]
+    if st.lower_index.shape[0] == 1:   # X = 1: the flat buffer is the owner's list
         c_cap = n_cap
     # Never store a non-finite vector or one made at an empty belief (it would poison the bound).
     ok = ok & jnp.all(jnp.isfinite(vec), -1) & (belief.sum(-1) > 1e-20)
-    pos, slot, written = _append_slots(st.ln, n_cap, st.lcnt, c_cap, owner, ok)
+    pos, slot, written = _append_slots(st.num_lower, n_cap, st.lower_count, c_cap, owner, ok)
     tgt = jnp.where(written, pos, n_cap)                                   # out of range: dropped
-    lv = st.lv.at[tgt].set(vec, mode="drop")
-    lb = st.lb.at[tgt].set(belief, mode="drop")
-    la = st.la.at[tgt].set(act, mode="drop")
-    lown = st.lown.at[tgt].set(owner, mode="drop")
-    lidx = st.lidx.at[jnp.where(written, owner, st.lidx.shape[0]), slot].set(pos, mode="drop")
-    lcnt = st.lcnt.at[owner].add(written.astype(jnp.int32))
-    return st.replace(lv=lv, lb=lb, la=la, lown=lown, lidx=lidx, lcnt=lcnt,
-                      ln=st.ln + jnp.sum(written).astype(jnp.int32),
-                      overflow=st.overflow | jnp.any(ok & ~written))
+    x_rows = st.lower_index.shape[0]
+    return st.replace(
+        lower_values=st.lower_values.at[tgt].set(vec, mode="drop"),
+        lower_beliefs=st.lower_beliefs.at[tgt].set(belief, mode="drop"),
+        lower_action=st.lower_action.at[tgt].set(act, mode="drop"),
+        lower_owner=st.lower_owner.at[tgt].set(owner, mode="drop"),
+        lower_index=st.lower_index.at[jnp.where(written, owner, x_rows), slot].set(pos, mode="drop"),
+        lower_count=st.lower_count.at[owner].add(written.astype(jnp.int32)),
+        num_lower=st.num_lower + jnp.sum(written).astype(jnp.int32),
+        overflow=st.overflow | jnp.any(ok & ~written))
 
 
 def _inv_part(p):
@@ -440,189 +542,483 @@ def _inf_part(p):
     return jnp.where(p > 0, 0.0, jnp.inf).astype(p.dtype)
 
 
-def _insert_points(st: Bounds, belief, value, owner, ok):
-    m_cap, p_cap = st.pb.shape[0], st.pidx.shape[1]
-    if st.pidx.shape[0] == 1:
+def _insert_points(st: SolverState, belief, value, owner, ok) -> SolverState:
+    m_cap, p_cap = st.upper_beliefs.shape[0], st.upper_index.shape[1]
+    if st.upper_index.shape[0] == 1:
         p_cap = m_cap
     # A point needs positive mass and a finite value: an empty point's sawtooth ratio is inf.
     ok = ok & jnp.isfinite(value) & (belief.sum(-1) > 1e-20)
-    pos, slot, written = _append_slots(st.pn, m_cap, st.pcnt, p_cap, owner, ok)
+    pos, slot, written = _append_slots(st.num_upper, m_cap, st.upper_count, p_cap, owner, ok)
     tgt = jnp.where(written, pos, m_cap)
     norm = belief / jnp.maximum(belief.sum(-1, keepdims=True), 1e-30)
     pc = jnp.sum(norm * st.corner[owner], -1)
+    x_rows = st.upper_index.shape[0]
     return st.replace(
-        pb=st.pb.at[tgt].set(norm, mode="drop"), pv=st.pv.at[tgt].set(value, mode="drop"),
-        pq=st.pq.at[tgt].set(_inv_part(norm), mode="drop"),
-        pz=st.pz.at[tgt].set(_inf_part(norm), mode="drop"),
-        pc=st.pc.at[tgt].set(pc, mode="drop"), pown=st.pown.at[tgt].set(owner, mode="drop"),
-        pidx=st.pidx.at[jnp.where(written, owner, st.pidx.shape[0]), slot].set(pos, mode="drop"),
-        pcnt=st.pcnt.at[owner].add(written.astype(jnp.int32)),
-        pn=st.pn + jnp.sum(written).astype(jnp.int32),
+        upper_beliefs=st.upper_beliefs.at[tgt].set(norm, mode="drop"),
+        upper_values=st.upper_values.at[tgt].set(value, mode="drop"),
+        upper_inverse=st.upper_inverse.at[tgt].set(_inv_part(norm), mode="drop"),
+        upper_infinite=st.upper_infinite.at[tgt].set(_inf_part(norm), mode="drop"),
+        upper_corner=st.upper_corner.at[tgt].set(pc, mode="drop"),
+        upper_owner=st.upper_owner.at[tgt].set(owner, mode="drop"),
+        upper_index=st.upper_index.at[jnp.where(written, owner, x_rows), slot].set(pos, mode="drop"),
+        upper_count=st.upper_count.at[owner].add(written.astype(jnp.int32)),
+        num_upper=st.num_upper + jnp.sum(written).astype(jnp.int32),
         overflow=st.overflow | jnp.any(ok & ~written))
 
 
-def _backup_batch(pm: Prepared, st: Bounds, x, beliefs, valid, tol, single_x):
-    """Back up B points and store the improvements. x [B], beliefs [B, Y], valid [B]."""
-    out = jax.vmap(lambda xx, bb: _backup_point(pm, st, xx, bb, single_x))(x, beliefs)
-    valid = _dedupe(x, beliefs, valid)
-    ok_low = valid & (out["new_low"] > out["lb_here"] + tol)
-    ok_up = valid & (out["new_up"] < out["ub_here"] - tol)
-    st = _insert_vectors(st, out["new_vec"], beliefs, out["new_act"], x, ok_low)
-    st = _insert_points(st, beliefs, out["new_up"], x, ok_up)
-    return st, out
-
-
 # ----------------------------------------------------------------------------------------------
-# One round: B forward trials from the roots, then backups along the paths in reverse.
+# One round: B forward trials from the start nodes, then backups along the paths in reverse.
 
-@partial(jax.jit, static_argnames=("trials", "depth", "single_x"), donate_argnames=("st",))
-def _round(pm: Prepared, st: Bounds, key: Array, start_p: Array, start_x: Array,
-           start_b: Array, eps: Array, tol: Array, *, trials: int, depth: int, single_x: bool):
-    """B forward trials, then backups along their paths deepest first.
+class _Trials(NamedTuple):
+    """The carry of a round's loop: both phases share it, so the backup is traced once."""
+    phase: Array         # [] 0 forward, 1 backward, 2 done
+    t: Array             # [] depth of the next forward step / of the last backed-up node + 1
+    t_end: Array         # [] depth reached by the forward phase
+    x: Array             # [B] int32 current node of each trial (forward)
+    belief: Array        # [B, Y]
+    active: Array        # [B] bool: the trial has not stopped
+    path_x: Array        # [T, B] int32 nodes visited
+    path_beliefs: Array  # [T, B, Y]
+    path_active: Array   # [T, B] bool
+    key: Array
+    state: SolverState
 
-    Trial roots are drawn from R start nodes (start_x [R], start_b [R, Y]) with probabilities
-    proportional to start_p [R]: the (x, initial_y[x]) of b0, or for a root-split flat problem
-    the successors (x', tau) of b0.
+
+def _start_values(pm: Prepared, st: SolverState, cfg: SolverConfig):
+    """Bounds at the start nodes -> lower [R], upper [R]."""
+    single_x = pm.succ.shape[0] == 1
+
+    def one(x, b):
+        here, zero = b[None, :], jnp.zeros(1, jnp.int32)
+        return (_lower_best(cfg, st, x[None], here, zero, single_x)[0][0],
+                _upper_saw(cfg, st, x[None], here, zero, single_x)[0])
+    return jax.vmap(one)(st.start_x, st.start_beliefs)
+
+
+def _root_values(pm: Prepared, st: SolverState, lo_r: Array, up_r: Array):
+    """The bounds at b0 from those at the start nodes, and the Q-values of the flat b0's
+    actions for a root split (else zeros) -> lower [], upper [], q_lower [A], q_upper [A]."""
+    a_n = pm.reward.shape[0]
+    act = st.start_action
+    seg = lambda v: jax.ops.segment_sum(st.start_weight * v, jnp.maximum(act, 0), num_segments=a_n)
+    q_lo = st.root_reward + pm.discount * seg(lo_r)
+    q_up = st.root_reward + pm.discount * seg(up_r)
+    split = act[0] >= 0
+    lower = jnp.where(split, jnp.max(q_lo), st.start_weight @ lo_r)
+    upper = jnp.where(split, jnp.max(q_up), st.start_weight @ up_r)
+    return lower, upper, q_lo, q_up
+
+
+def bounds_at_start(prepared: Prepared, state: SolverState,
+                    config: SolverConfig = SolverConfig()):
+    """The bounds at b0 -> (lower [], upper []). For a MOMDP sum_x p(x) V(x, b_y0(x)); for a
+    root-split flat problem max_a of the flat b0's Q-values."""
+    lo_r, up_r = _start_values(prepared, state, config)
+    lower, upper, _, _ = _root_values(prepared, state, lo_r, up_r)
+    return lower, upper
+
+
+def _start_probs(pm: Prepared, st: SolverState, cfg: SolverConfig, lo_r, up_r, q_lo, q_up):
+    """Where trials start: x0 in proportion to p(x) times the gap at x; for a root split the
+    upper-bound greedy root action (and with weight `explore` any plausible other) times
+    p(o | b0, a) times the gap. -> [R], sums to 1."""
+    gap = jnp.maximum(up_r - lo_r, 1e-12)
+    a_n = q_up.shape[0]
+    w = jnp.where(q_up >= jnp.max(q_lo), cfg.explore, 0.0)
+    w = w.at[jnp.argmax(q_up)].set(1.0)
+    split = st.start_action[0] >= 0
+    p = jnp.where(split, w[jnp.clip(st.start_action, 0, a_n - 1)], 1.0) * st.start_weight * gap
+    p = jnp.where(jnp.sum(p) > 0, p, st.start_weight + 1e-30)
+    return p / jnp.sum(p)
+
+
+def _round(pm: Prepared, st: SolverState, key: Array, start_p: Array, eps: Array,
+           cfg: SolverConfig):
+    """B forward trials, then backups along their paths deepest first -> (state, depth).
 
     One while_loop runs both phases so that the backup kernel is traced (and compiled) once:
-    steps 0..t_end-1 walk forward, the following t_end steps back up path[t_end-1 .. 0].
-    """
-    a_n, x_n, y_n, k_n, o_n, j_n = pm.shape
+    steps 0..t_end-1 walk forward, the following t_end steps back up path[t_end-1 .. 0]."""
+    single_x = pm.succ.shape[0] == 1
+    trials = cfg.trials
+    depth = cfg.depth if cfg.depth is not None else cfg.min_depth   # static: resolve first
     gamma = pm.discount
+    y_n = pm.shape[2]
+    tol = st.improve_tol
     key, k_root, k_eps = jax.random.split(key, 3)
     i0 = jax.random.categorical(k_root, jnp.log(start_p), shape=(trials,))
-    x0, b0 = start_x[i0].astype(jnp.int32), start_b[i0]
-    eps_t = eps * jax.random.uniform(k_eps, (trials,), minval=KAPPA_SPREAD, maxval=1.0)
+    x0, b0 = st.start_x[i0].astype(jnp.int32), st.start_beliefs[i0]
+    eps_t = eps * jax.random.uniform(k_eps, (trials,), minval=cfg.kappa_spread, maxval=1.0)
     rows = jnp.arange(trials)
 
-    def cond(c):
-        return c["phase"] < 2
-
-    def body(c):
-        fwd = c["phase"] == 0
-        t = jnp.where(fwd, c["t"], c["t"] - 1)
+    def body(c: _Trials) -> _Trials:
+        fwd = c.phase == 0
+        t = jnp.where(fwd, c.t, c.t - 1)
         t_safe = jnp.clip(t, 0, depth - 1)
-        xin = jnp.where(fwd, c["x"], c["px"][t_safe])
-        bin_ = jnp.where(fwd, c["b"], c["pb"][t_safe])
-        vin = jnp.where(fwd, c["active"], c["pv"][t_safe])
-        st = c["st"]
-        out = jax.vmap(lambda xx, bb: _backup_point(pm, st, xx, bb, single_x))(xin, bin_)
+        xin = jnp.where(fwd, c.x, c.path_x[t_safe])
+        bin_ = jnp.where(fwd, c.belief, c.path_beliefs[t_safe])
+        vin = jnp.where(fwd, c.active, c.path_active[t_safe])
+        st = c.state
+        out = jax.vmap(lambda xx, bb: _backup_point(pm, st, xx, bb, single_x, cfg))(xin, bin_)
 
         # Backward phase: store the improved bounds (nothing is stored on the way down).
         ok = _dedupe(xin, bin_, vin & ~fwd)
-        st = _insert_vectors(st, out["new_vec"], bin_, out["new_act"], xin,
-                             ok & (out["new_low"] > out["lb_here"] + tol))
-        st = _insert_points(st, bin_, out["new_up"], xin, ok & (out["new_up"] < out["ub_here"] - tol))
+        st = _insert_vectors(st, out.new_vector, bin_, out.new_action, xin,
+                             ok & (out.new_lower > out.lower_here + tol))
+        st = _insert_points(st, bin_, out.new_upper, xin, ok & (out.new_upper < out.upper_here - tol))
 
         # Forward phase: record the node and choose the successor.
-        key, k_a, k_o = jax.random.split(c["key"], 3)
+        key, k_a, k_o = jax.random.split(c.key, 3)
         thresh = eps_t * gamma ** (-t_safe.astype(bin_.dtype))               # [B]
-        gap = out["ub_here"] - out["lb_here"]
-        q_up = out["q_up"] + 1e-6 * tol * jax.random.uniform(k_a, out["q_up"].shape)
+        gap = out.upper_here - out.lower_here
+        q_up = out.q_upper + 1e-6 * tol * jax.random.uniform(k_a, out.q_upper.shape)
         act = jnp.argmax(q_up, axis=-1)                                     # [B]
-        if EXPLORE > 0:
+        if cfg.explore > 0:
             # Parallel trials from one root would retrace one path: trials 1.. sometimes take
             # another action that may still be optimal (upper Q >= best lower Q). Trial 0 stays
             # upper-bound greedy; the bounds are valid whatever the sampling.
             k_x, k_r = jax.random.split(jax.random.fold_in(k_a, 1))
-            plausible = out["q_up"] >= jnp.max(out["q_low"], axis=-1, keepdims=True)
+            plausible = out.q_upper >= jnp.max(out.q_lower, axis=-1, keepdims=True)
             other = jax.random.categorical(k_r, jnp.where(plausible, 0.0, -jnp.inf), axis=-1)
-            explore = (rows > 0) & (jax.random.uniform(k_x, (trials,)) < EXPLORE) & \
+            explore = (rows > 0) & (jax.random.uniform(k_x, (trials,)) < cfg.explore) & \
                 jnp.any(plausible, axis=-1)
             act = jnp.where(explore, other, act)
         sel = lambda arr: jnp.take_along_axis(arr, act[:, None, None], axis=1)[:, 0]   # [B, L]
-        excess = (sel(out["ub_succ"]) - sel(out["lo_succ"])
-                  - sel(out["psucc"]) * (thresh / gamma)[:, None])                # [B, L]
+        excess = (sel(out.succ_upper) - sel(out.succ_lower)
+                  - sel(out.succ_prob) * (thresh / gamma)[:, None])               # [B, L]
         excess = jnp.maximum(excess, 0.0)
         has = jnp.any(excess > 0, axis=-1)
         pick = jax.random.categorical(k_o, jnp.log(jnp.where(has[:, None], excess, 1.0)), axis=-1)
-        nb = out["tau"][rows, act, pick]                                    # [B, Y]
+        nb = out.successors[rows, act, pick]                                # [B, Y]
         nb = nb / jnp.maximum(nb.sum(-1, keepdims=True), 1e-30)
         nx = pm.live_x[xin, act, pick]
-        active = c["active"] & (gap > thresh) & has
-        px = jnp.where(fwd, c["px"].at[t_safe].set(xin), c["px"])
-        pb = jnp.where(fwd, c["pb"].at[t_safe].set(bin_), c["pb"])
-        pv = jnp.where(fwd, c["pv"].at[t_safe].set(c["active"]), c["pv"])
+        active = c.active & (gap > thresh) & has
+        # In-place row writes (a select over the whole [T, B, Y] path would copy it each step).
+        path_x = c.path_x.at[t_safe].set(jnp.where(fwd, xin, c.path_x[t_safe]))
+        path_b = c.path_beliefs.at[t_safe].set(jnp.where(fwd, bin_, c.path_beliefs[t_safe]))
+        path_v = c.path_active.at[t_safe].set(jnp.where(fwd, c.active, c.path_active[t_safe]))
         t_new = jnp.where(fwd, t + 1, t)
         # Switch to the backward phase when every trial has stopped or the depth limit is hit;
         # finish when the backward phase has backed up depth 0.
         go_back = fwd & ((t_new >= depth) | ~jnp.any(active))
-        phase = jnp.where(go_back, 1, jnp.where(~fwd & (t <= 0), 2, c["phase"]))
-        t_end = jnp.where(go_back, t_new, c["t_end"])
-        return dict(phase=phase, t=t_new, t_end=t_end, x=jnp.where(fwd, nx, c["x"]),
-                    b=jnp.where(fwd, nb, c["b"]), active=jnp.where(fwd, active, c["active"]),
-                    px=px, pb=pb, pv=pv, key=key, st=st)
+        phase = jnp.where(go_back, 1, jnp.where(~fwd & (t <= 0), 2, c.phase))
+        t_end = jnp.where(go_back, t_new, c.t_end)
+        return _Trials(phase=phase, t=t_new, t_end=t_end, x=jnp.where(fwd, nx, c.x),
+                       belief=jnp.where(fwd, nb, c.belief),
+                       active=jnp.where(fwd, active, c.active), path_x=path_x,
+                       path_beliefs=path_b, path_active=path_v, key=key, state=st)
 
-    init = dict(phase=jnp.asarray(0), t=jnp.asarray(0), t_end=jnp.asarray(0), x=x0, b=b0,
-                active=jnp.ones(trials, bool), px=jnp.zeros((depth, trials), jnp.int32),
-                pb=jnp.zeros((depth, trials, y_n), b0.dtype), pv=jnp.zeros((depth, trials), bool),
-                key=key, st=st)
-    c = jax.lax.while_loop(cond, body, init)
-    return c["st"], c["t_end"]
+    init = _Trials(phase=jnp.asarray(0), t=jnp.asarray(0), t_end=jnp.asarray(0), x=x0, belief=b0,
+                   active=jnp.ones(trials, bool), path_x=jnp.zeros((depth, trials), jnp.int32),
+                   path_beliefs=jnp.zeros((depth, trials, y_n), b0.dtype),
+                   path_active=jnp.zeros((depth, trials), bool), key=key, state=st)
+    c = jax.lax.while_loop(lambda c: c.phase < 2, body, init)
+    return c.state, c.t_end
 
 
-@partial(jax.jit, static_argnames=("single_x",))
-def _start_bounds(pm: Prepared, st: Bounds, xs: Array, beliefs: Array, *, single_x: bool):
-    """Bounds at the nodes (xs [R], beliefs [R, Y]) -> lower [R], upper [R]."""
-    def one(x, b):
-        here, zero = b[None, :], jnp.zeros(1, jnp.int32)
-        return (_lower_best(st, x[None], here, zero, single_x)[0][0],
-                _upper_saw(st, x[None], here, zero, single_x)[0])
-    return jax.vmap(one)(xs, beliefs)
+def step(prepared: Prepared, state: SolverState, key: Array,
+         config: SolverConfig = SolverConfig()):
+    """One round: B trials from the start nodes guided by the bounds, then backups of both
+    bounds along their paths. Pure (jit with config static; vmap over stacked prepared /
+    state / keys). -> (state, StepInfo)."""
+    lo_r, up_r = _start_values(prepared, state, config)
+    lower, upper, q_lo, q_up = _root_values(prepared, state, lo_r, up_r)
+    start_p = _start_probs(prepared, state, config, lo_r, up_r, q_lo, q_up)
+    eps = jnp.maximum(config.kappa * (upper - lower), 0.5 * state.target_gap).astype(jnp.float32)
+    state, depth = _round(prepared, state, key, start_p, eps, config)
+    return state, StepInfo(lower=lower, upper=upper, depth=depth, num_lower=state.num_lower,
+                           num_upper=state.num_upper)
+
+
+_step_jit = jax.jit(step, static_argnames=("config",), donate_argnames=("state",))
+_bounds_jit = jax.jit(bounds_at_start, static_argnames=("config",))
 
 
 # ----------------------------------------------------------------------------------------------
-# Host side: buffers, pruning, growth.
+# State construction and compaction (jnp: used by `init`, the host driver's buffer growth and
+# the in-graph pruning of `solve_batch`).
+
+class Starts(NamedTuple):
+    """Trial start nodes: (x, belief) with weights, and for a root-split flat problem the root
+    action leading to each node and R(b0, a)."""
+    x: Array            # [R] int32
+    beliefs: Array      # [R, Y]
+    weight: Array       # [R]
+    action: Array       # [R] int32 (-1: no root split)
+    root_reward: Array  # [A]
+
+
+def default_starts(prepared: Prepared) -> Starts:
+    """One start node per x: (x, initial_y[x]) with weight initial_x[x] (traceable)."""
+    a_n, x_n = prepared.reward.shape[:2]
+    return Starts(x=jnp.arange(x_n, dtype=jnp.int32), beliefs=prepared.initial_y,
+                  weight=prepared.initial_x, action=jnp.full(x_n, -1, jnp.int32),
+                  root_reward=jnp.zeros(a_n, prepared.reward.dtype))
+
+
+def _pad_rows(a: Array, cap: int) -> Array:
+    n = a.shape[0]
+    if n >= cap:
+        return a[:cap]
+    return jnp.concatenate([a, jnp.zeros((cap - n,) + a.shape[1:], a.dtype)], 0)
+
+
+def _pack(owner: Array, keep: Array, cap: int, x_n: int):
+    """Kept rows first (in their order), truncated / padded to cap. owner, keep [n] ->
+    (order [cap] row of each slot, count [], index [X, cap] positions per owner, counts [X])."""
+    order = jnp.argsort(~keep, stable=True)
+    order = _pad_rows(order, cap)
+    count = jnp.minimum(jnp.sum(keep), cap).astype(jnp.int32)
+    valid = jnp.arange(cap) < count
+    own = jnp.where(valid, owner[order] if owner.shape[0] else 0, x_n)
+    if x_n == 1:   # X = 1 reads the flat buffers: no index table
+        return order, valid, count, jnp.zeros((1, 1), jnp.int32), count[None]
+    hot = (own[:, None] == jnp.arange(x_n)[None, :])                         # [cap, X]
+    rank = jnp.take_along_axis(jnp.cumsum(hot, 0) - 1, jnp.minimum(own, x_n - 1)[:, None], 1)[:, 0]
+    index = jnp.zeros((x_n, cap), jnp.int32).at[own, rank].set(
+        jnp.arange(cap, dtype=jnp.int32), mode="drop")
+    return order, valid, count, index, jnp.sum(hot, 0).astype(jnp.int32)
+
+
+def _take(a: Array, order: Array, valid: Array, cap: int) -> Array:
+    """Rows a[order] where valid, zeros elsewhere -> [cap, ...]."""
+    if a.shape[0] == 0:
+        return jnp.zeros((cap,) + a.shape[1:], a.dtype)
+    mask = valid.reshape((cap,) + (1,) * (a.ndim - 1))
+    return jnp.where(mask, a[order], jnp.zeros((), a.dtype))
+
+
+def _pack_lower(values, beliefs, action, owner, keep, cap: int, x_n: int) -> dict:
+    order, valid, count, index, counts = _pack(owner, keep, cap, x_n)
+    t = lambda a: _take(a, order, valid, cap)
+    return dict(lower_values=t(values), lower_beliefs=t(beliefs),
+                lower_action=t(action).astype(jnp.int32), lower_owner=t(owner).astype(jnp.int32),
+                num_lower=count, lower_index=index, lower_count=counts)
+
+
+def _pack_upper(beliefs, values, owner, keep, cap: int, x_n: int, corner: Array) -> dict:
+    order, valid, count, index, counts = _pack(owner, keep, cap, x_n)
+    t = lambda a: _take(a, order, valid, cap)
+    b, own = t(beliefs), t(owner).astype(jnp.int32)
+    return dict(upper_beliefs=b, upper_values=t(values),
+                upper_corner=jnp.where(valid, jnp.sum(b * corner[own], -1), 0.0),
+                upper_inverse=_inv_part(b), upper_infinite=_inf_part(b), upper_owner=own,
+                num_upper=count, upper_index=index, upper_count=counts)
+
+
+def _initial_keep(blind: Array) -> Array:
+    """Blind vectors [A, X, Y] not pointwise dominated by another action's at the same x (ties
+    keep the lowest action) -> [A, X] bool (all True when A > 64)."""
+    a_n = blind.shape[0]
+    if a_n > 64:
+        return jnp.ones(blind.shape[:2], bool)
+    ge = jnp.all(blind[None] >= blind[:, None], -1)                          # [A, A', X]: a' >= a
+    gt = jnp.any(blind[None] > blind[:, None], -1)
+    lower_id = (jnp.arange(a_n)[None, :] < jnp.arange(a_n)[:, None])[..., None]
+    other = ~jnp.eye(a_n, dtype=bool)[..., None]
+    return ~jnp.any(other & ge & (gt | lower_id), axis=1)
+
+
+def capacities(config: SolverConfig, prepared: Prepared):
+    """Initial buffer capacities (N, U) for a model: as large as config.buffer_bytes allow,
+    within [init_*, max_*], with room for two rounds."""
+    a_n, x_n, y_n = prepared.reward.shape[-3:]
+    per_round = config.trials * trial_depth(config, float(np.max(np.asarray(prepared.discount))), y_n)
+    budget = lambda per_row, most: min(most, 1 << max(int(config.buffer_bytes // per_row).bit_length() - 1, 0))
+    n_cap = _pow2(max(min(config.init_vectors, budget(1, config.max_vectors)),
+                      budget(8 * y_n, config.max_vectors), a_n * x_n + 2 * per_round))
+    u_cap = _pow2(max(min(config.init_points, budget(1, config.max_points)),
+                      budget(12 * y_n, config.max_points), 2 * per_round))
+    return n_cap, u_cap
+
 
 def _pow2(n: int) -> int:
     return 1 << max(int(n) - 1, 1).bit_length()
 
 
-def _build_state(pm: Prepared, vectors, points, corner: np.ndarray, n_cap, c_cap, m_cap, p_cap):
-    """Fresh Bounds from host lists. vectors = (values [n, Y], beliefs [n, Y], action, owner);
-    points = (beliefs [m, Y], value [m], owner [m])."""
+def _value_scale(prepared: Prepared) -> Array:
+    r = prepared.reward
+    return (jnp.max(r) - jnp.min(r) + 1e-6) / (1.0 - prepared.discount)
+
+
+def init(prepared: Prepared, config: SolverConfig = SolverConfig(), *, blind=None, corner=None,
+         starts: Optional[Starts] = None, capacity=None, precision=1e-3) -> SolverState:
+    """A fresh solver state: the blind-policy vectors (not pointwise dominated) per owner and an
+    empty point set over the corner values. blind [A, X, Y] and corner [X, Y] default to the
+    converged blind and FIB bounds; starts default to `default_starts`; capacity (N, U) to
+    `capacities`. Traceable when blind, corner and capacity are given (vmap over variants)."""
+    a_n, x_n, y_n = prepared.reward.shape
+    if blind is None:
+        blind = bound_iterations(prepared, bound_start(prepared, "blind"), BOUND_MAX_ITERS,
+                                 kind="blind")[0]
+    if corner is None:
+        q = bound_iterations(prepared, bound_start(prepared, "qmdp"), BOUND_MAX_ITERS, kind="qmdp")[0]
+        corner = bound_iterations(prepared, q, BOUND_MAX_ITERS, kind="fib")[0].max(0)
+    starts = default_starts(prepared) if starts is None else starts
+    n_cap, u_cap = capacities(config, prepared) if capacity is None else capacity
+    keep = _initial_keep(blind)                                                # [A, X]
+    values = jnp.transpose(blind, (1, 0, 2)).reshape(x_n * a_n, y_n)           # row x * A + a
+    owner = jnp.repeat(jnp.arange(x_n, dtype=jnp.int32), a_n)
+    action = jnp.tile(jnp.arange(a_n, dtype=jnp.int32), x_n)
+    lower = _pack_lower(values, prepared.initial_y[owner], action, owner, keep.T.reshape(-1),
+                        n_cap, x_n)
+    empty = jnp.zeros((0, y_n), jnp.float32)
+    upper = _pack_upper(empty, jnp.zeros(0), jnp.zeros(0, jnp.int32), jnp.zeros(0, bool), u_cap,
+                        x_n, corner)
+    return SolverState(**lower, **upper, corner=jnp.asarray(corner, jnp.float32),
+                       overflow=jnp.asarray(False), start_x=jnp.asarray(starts.x, jnp.int32),
+                       start_beliefs=jnp.asarray(starts.beliefs, jnp.float32),
+                       start_weight=jnp.asarray(starts.weight, jnp.float32),
+                       start_action=jnp.asarray(starts.action, jnp.int32),
+                       root_reward=jnp.asarray(starts.root_reward, jnp.float32),
+                       target_gap=jnp.asarray(precision, jnp.float32),
+                       improve_tol=(config.improve_rtol * _value_scale(prepared)).astype(jnp.float32))
+
+
+def with_contents(state: SolverState, vectors, points, capacity) -> SolverState:
+    """The state with these buffer contents (host arrays), packed at capacity (N, U) in the
+    layout of `_pack` (NumPy: counts change every call, so jnp would recompile each time).
+    vectors = (values [n, Y], beliefs [n, Y], action [n], owner [n]); points = (beliefs [m, Y],
+    values [m], owner [m])."""
+    corner = np.asarray(state.corner)
     x_n, y_n = corner.shape
-    lv_h, lb_h, la_h, lo_h = vectors
-    n = len(la_h)
-    lv = np.zeros((n_cap, y_n), np.float32); lv[:n] = lv_h
-    lb = np.zeros((n_cap, y_n), np.float32); lb[:n] = lb_h
-    la = np.zeros(n_cap, np.int32); la[:n] = la_h
-    lown = np.zeros(n_cap, np.int32); lown[:n] = lo_h
-    lidx = np.zeros((x_n, c_cap), np.int32)
-    lcnt = np.bincount(lo_h, minlength=x_n).astype(np.int32)
-    order = np.argsort(lo_h, kind="stable")
-    starts = np.concatenate([[0], np.cumsum(lcnt)[:-1]])
-    for x in (np.nonzero(lcnt)[0] if x_n > 1 else ()):   # X = 1 reads the flat buffer
-        lidx[x, :lcnt[x]] = order[starts[x]:starts[x] + lcnt[x]]
-    pb_h, pv_h, po_h = points
-    m = len(pv_h)
-    pb = np.zeros((m_cap, y_n), np.float32); pb[:m] = pb_h
-    pv = np.zeros(m_cap, np.float32); pv[:m] = pv_h
-    pown = np.zeros(m_cap, np.int32); pown[:m] = po_h
-    pc = np.zeros(m_cap, np.float32); pc[:m] = np.sum(pb_h * corner[po_h], -1)
-    pidx = np.zeros((x_n, p_cap), np.int32)
-    pcnt = np.bincount(po_h, minlength=x_n).astype(np.int32)
-    order = np.argsort(po_h, kind="stable")
-    starts = np.concatenate([[0], np.cumsum(pcnt)[:-1]])
-    for x in (np.nonzero(pcnt)[0] if x_n > 1 else ()):
-        pidx[x, :pcnt[x]] = order[starts[x]:starts[x] + pcnt[x]]
+    n_cap, m_cap = capacity
+    c_cap, p_cap = (1, 1) if x_n == 1 else (n_cap, m_cap)
+
+    def table(owner, cap_owner):
+        idx = np.zeros((x_n, cap_owner), np.int32)
+        cnt = np.bincount(owner, minlength=x_n).astype(np.int32)
+        if x_n > 1:
+            order = np.argsort(owner, kind="stable")
+            first = np.concatenate([[0], np.cumsum(cnt)[:-1]])
+            for x in np.nonzero(cnt)[0]:
+                idx[x, :cnt[x]] = order[first[x]:first[x] + cnt[x]]
+        return idx, cnt
+
+    def rows(a, cap, dtype):
+        a = np.asarray(a, dtype)
+        out = np.zeros((cap,) + a.shape[1:], dtype)
+        out[:len(a)] = a
+        return out
+
+    lv, lb, la, lo = vectors
+    lo = np.asarray(lo, np.int32)
+    lidx, lcnt = table(lo, c_cap)
+    pb, pv, po = points
+    po = np.asarray(po, np.int32)
+    pb = np.asarray(pb, np.float32).reshape(-1, y_n)
+    pidx, pcnt = table(po, p_cap)
+    pb_full = rows(pb, m_cap, np.float32)
+    pc = rows(np.sum(pb * corner[po], -1), m_cap, np.float32)
     j = jnp.asarray
-    return Bounds(lv=j(lv), lb=j(lb), la=j(la), lown=j(lown), ln=j(np.int32(n)), lidx=j(lidx),
-                  lcnt=j(lcnt), pb=j(pb), pv=j(pv), pc=j(pc), pq=_inv_part(j(pb)), pz=_inf_part(j(pb)),
-                  pown=j(pown), pn=j(np.int32(m)),
-                  pidx=j(pidx), pcnt=j(pcnt), corner=j(corner.astype(np.float32)),
-                  overflow=j(False))
+    return state.replace(
+        lower_values=j(rows(lv, n_cap, np.float32)), lower_beliefs=j(rows(lb, n_cap, np.float32)),
+        lower_action=j(rows(la, n_cap, np.int32)), lower_owner=j(rows(lo, n_cap, np.int32)),
+        num_lower=j(np.int32(len(lo))), lower_index=j(lidx), lower_count=j(lcnt),
+        upper_beliefs=j(pb_full), upper_values=j(rows(pv, m_cap, np.float32)), upper_corner=j(pc),
+        upper_inverse=_inv_part(j(pb_full)), upper_infinite=_inf_part(j(pb_full)),
+        upper_owner=j(rows(po, m_cap, np.int32)), num_upper=j(np.int32(len(po))),
+        upper_index=j(pidx), upper_count=j(pcnt), overflow=j(False))
 
 
-def _host_contents(st: Bounds):
+def _witness_keep(st: SolverState, extra_beliefs=None, extra_owner=None) -> Array:
+    """In-graph: the vectors that are best (for their owner) at some witness belief: the stored
+    vectors' creation beliefs, the upper-bound points and the start nodes. -> [N] bool.
+    Any subset of valid lower-bound vectors is a valid lower bound."""
+    n_cap = st.lower_values.shape[0]
+    used_v = jnp.arange(n_cap) < st.num_lower
+    used_p = jnp.arange(st.upper_beliefs.shape[0]) < st.num_upper
+    wit = jnp.concatenate([st.lower_beliefs, st.upper_beliefs, st.start_beliefs], 0)
+    wit_own = jnp.concatenate([st.lower_owner, st.upper_owner, st.start_x], 0)
+    wit_ok = jnp.concatenate([used_v, used_p, jnp.ones(st.start_x.shape, bool)], 0)
+    score = wit @ st.lower_values.T                                            # [W, N]
+    mine = (wit_own[:, None] == st.lower_owner[None, :]) & used_v[None, :]
+    best = jnp.argmax(jnp.where(mine, score, -jnp.inf), axis=1)                # [W]
+    ok = wit_ok & jnp.any(mine, axis=1)
+    return jnp.zeros(n_cap, bool).at[jnp.where(ok, best, n_cap)].set(True, mode="drop")
+
+
+def _newest_keep(st: SolverState, per_owner: int) -> Array:
+    """In-graph: the newest `per_owner` points of each owner, plus at every start node the point
+    that sets the sawtooth there (so that the bound at b0 never rises). -> [U] bool."""
+    u_cap = st.upper_beliefs.shape[0]
+    used = jnp.arange(u_cap) < st.num_upper
+    own = st.upper_owner
+    # rank from the newest within the owner: later rows of the same owner
+    later = jnp.cumsum((own[None, :] == own[:, None]) & used[None, :] &
+                       (jnp.arange(u_cap)[None, :] > jnp.arange(u_cap)[:, None]), axis=1)[:, -1]
+    keep = used & (later < per_owner)
+    ratio = jnp.min(st.start_beliefs[:, None, :] * st.upper_inverse[None]
+                    + st.upper_infinite[None], -1)                             # [R, U]
+    term = jnp.where(used[None] & (own[None] == st.start_x[:, None]) & jnp.isfinite(ratio),
+                     ratio * (st.upper_values - st.upper_corner)[None], jnp.inf)
+    i = jnp.argmin(term, axis=1)
+    hit = jnp.take_along_axis(term, i[:, None], 1)[:, 0] < 0
+    return keep.at[jnp.where(hit, i, u_cap)].set(True, mode="drop")
+
+
+def compact(state: SolverState, config: SolverConfig = SolverConfig()) -> SolverState:
+    """In-graph pruning at fixed capacity (traceable, vmappable): keep the vectors best at some
+    witness belief (`_witness_keep`) and, per owner, the newest points (`_newest_keep`)."""
+    n_cap, y_n = state.lower_values.shape
+    u_cap = state.upper_beliefs.shape[0]
+    x_n = state.corner.shape[0]
+    per_owner = max(config.owner_point_cap(y_n) or u_cap, 1)
+    per_owner = min(per_owner, max(u_cap // (2 * max(x_n, 1)), 4))
+    lower = _pack_lower(state.lower_values, state.lower_beliefs, state.lower_action,
+                        state.lower_owner, _witness_keep(state), n_cap, x_n)
+    upper = _pack_upper(state.upper_beliefs, state.upper_values, state.upper_owner,
+                        _newest_keep(state, per_owner), u_cap, x_n, state.corner)
+    return state.replace(**lower, **upper, overflow=jnp.asarray(False))
+
+
+_init_jit = jax.jit(init, static_argnames=("config", "capacity"))
+
+
+def export(prepared: Prepared, state: SolverState, config: SolverConfig = SolverConfig()) -> AlphaVectors:
+    """The lower-bound vectors as AlphaVectors over y with their owner x and action (host side).
+    With config.compact_export only those best at some stored witness belief are kept (the
+    creation beliefs of all stored vectors, the upper-bound points, the start nodes and each
+    owner's initial belief): the value at those beliefs is unchanged."""
+    vec, pts = _host_contents(state)
+    if config.compact_export:
+        starts = (np.asarray(state.start_x), np.asarray(state.start_beliefs))
+        vec = _prune_vectors(vec, pts, starts, np.asarray(prepared.initial_y))
+        vec = _drop_dominated(vec)
+    lv, _, la, lo = vec
+    return AlphaVectors(values=lv.astype(np.float32), action=la.astype(np.int32),
+                        x=lo.astype(np.int32))
+
+
+def _drop_dominated(vec, most: int = 4096):
+    """Per owner, drop vectors pointwise dominated by another (ties keep the first)."""
+    lv, lb, la, lo = vec
+    keep = np.ones(len(la), bool)
+    for x in np.unique(lo):
+        ids = np.nonzero(lo == x)[0]
+        if len(ids) < 2 or len(ids) > most:
+            continue
+        v = lv[ids].astype(np.float64)
+        ge = np.all(v[None, :, :] >= v[:, None, :], -1)                         # [i, j]: j >= i
+        gt = np.any(v[None, :, :] > v[:, None, :], -1)
+        earlier = np.tril(np.ones((len(ids), len(ids)), bool), -1)             # j < i
+        np.fill_diagonal(ge, False)
+        keep[ids[np.any(ge & (gt | earlier), axis=1)]] = False
+    return tuple(a[keep] for a in vec)
+
+
+def _host_contents(st: SolverState):
     """The used rows of the buffers as NumPy arrays (whole buffers are copied and sliced on the
     host: slicing on the device would compile a new program for every count)."""
-    n, m = int(st.ln), int(st.pn)
+    n, m = int(st.num_lower), int(st.num_upper)
     h = lambda a, k: np.asarray(a)[:k]
-    vec = (h(st.lv, n), h(st.lb, n), h(st.la, n), h(st.lown, n))
-    pts = (h(st.pb, m), h(st.pv, m), h(st.pown, m))
+    vec = (h(st.lower_values, n), h(st.lower_beliefs, n), h(st.lower_action, n),
+           h(st.lower_owner, n))
+    pts = (h(st.upper_beliefs, m), h(st.upper_values, m), h(st.upper_owner, m))
     return vec, pts
 
+
+# ----------------------------------------------------------------------------------------------
+# Host side: pruning on the host, flat POMDPs as blocks.
 
 def _prune_vectors(vec, pts, starts, initial_y: np.ndarray):
     """Keep, per owner, the vectors that are best at some witness belief: the beliefs the vectors
@@ -813,43 +1209,24 @@ def blocks_to_momdp(model: POMDP, block: np.ndarray, index: np.ndarray, sizes) -
                  observation_names=model.observation_names)
 
 
+
+
 # ----------------------------------------------------------------------------------------------
-# The solver.
+# The anytime host driver.
 
-def _initial_vectors(pm: Prepared, blind: np.ndarray, initial_y: np.ndarray):
-    """Blind-policy vectors per owner x, without the pointwise-dominated ones."""
-    a_n, x_n, y_n = blind.shape
-    vals, acts, owners = [], [], []
-    for x in range(x_n):
-        keep = _dominance_filter(blind[:, x]) if a_n <= 64 else np.ones(a_n, bool)
-        for a in np.nonzero(keep)[0]:
-            vals.append(blind[a, x]); acts.append(a); owners.append(x)
-    vals = np.asarray(vals, np.float32)
-    owners = np.asarray(owners, np.int32)
-    return vals, initial_y[owners].astype(np.float32), np.asarray(acts, np.int32), owners
+@dataclass(frozen=True)
+class _Reduction:
+    """How a flat POMDP was turned into the MOMDP that is solved (None fields: not at all)."""
+    flat: Optional[POMDP] = None
+    flat_map: Optional[tuple] = None     # (block [S], index [S], S) for block MOMDPs
+    root: Optional[tuple] = None         # (successors of b0, R(b0, a)) for a root split
 
 
-def solve(model, *, timeout: float = 60.0, precision: float = 1e-3,
-          progress: Optional[Callable[[dict], None]] = None, seed: int = 0,
-          trials: int = DEFAULT_TRIALS, depth: int = DEFAULT_DEPTH) -> SolveResult:
-    """Anytime point-based solve. Stops when upper - lower at b0 <= precision or after timeout s.
-
-    model: POMDP or MOMDP. Returns alpha vectors (lower bound / policy; flat vectors with x = 0 for
-    a POMDP) and the bounds at b0 (for a MOMDP: sum_x p(x) V(x, b_y0(x))).
-    progress(record) is called after every round with the history record
-    (time_s, lower, upper, num_alpha, num_points, capacity).
-    """
-    # Full f32 matrix products: GPUs default to TF32 (10-bit mantissa), which is far too coarse
-    # for bound comparisons at 1e-8 of the value scale.
-    with jax.default_matmul_precision("highest"):
-        return _solve(model, timeout, precision, progress, seed, trials, depth)
-
-
-def _blocks_pay(sizes, s_n: int) -> bool:
+def _blocks_pay(sizes, s_n: int, gain: int) -> bool:
     """Blocks are worth it only where the padded blocks are much smaller than the flat state
     space (Hallway's blocks are 56 states + 4 goal singletons: no gain, and it loses the dense
     path)."""
-    return len(sizes) > 1 and BLOCK_GAIN * int(np.max(sizes)) <= s_n and \
+    return len(sizes) > 1 and gain * int(np.max(sizes)) <= s_n and \
         len(sizes) * int(np.max(sizes)) <= 2 * s_n
 
 
@@ -871,145 +1248,264 @@ def root_successors(model: POMDP):
     return out, np.asarray(model.reward, np.float64) @ b0
 
 
-def _solve(model, timeout, precision, progress, seed, trials, depth) -> SolveResult:
-    start = time.perf_counter()
-    flat_map = root = None
-    if isinstance(model, POMDP):
-        flat = model
-        block, index, sizes = observed_blocks(model)
-        if not _blocks_pay(sizes, model.num_states):
-            # b0 itself may span blocks that every later belief stays inside (TagAvoid.pomdp:
-            # the robot's start cell is unknown, and observed from the first step on). Then the
-            # first step is backed up on the flat b0 and the rest is solved as a MOMDP.
-            succ, r0 = root_successors(model)
-            b2, i2, z2 = observed_blocks(model, seeds=[np.nonzero(t > 0)[0] for *_, t in succ])
-            if _blocks_pay(z2, model.num_states):
-                block, index, sizes = b2, i2, z2
-                mix = sum(pr * t for _, _, pr, t in succ) / model.num_actions
-                root = (succ, r0)
-                model = model.replace(initial_belief=mix.astype(np.float32))
-        if _blocks_pay(sizes, model.num_states):
-            flat_map = (block, index, model.num_states)
-            model = blocks_to_momdp(model, block, index, sizes)
-        else:
-            model = as_momdp(model)
-    elif not isinstance(model, MOMDP):
+def reduce_model(model, config: SolverConfig = SolverConfig()):
+    """The MOMDP that `solve` solves for a model, and how to map its vectors back. -> (MOMDP,
+    _Reduction). A flat POMDP becomes the MOMDP of its observed blocks where that pays, possibly
+    after a root split; otherwise X = 1."""
+    if isinstance(model, MOMDP):
+        return model, _Reduction()
+    if not isinstance(model, POMDP):
         raise TypeError(f"solve: expected a POMDP or MOMDP, got {type(model).__name__}")
-    pm = prepare(model)
-    a_n, x_n, y_n, k_n, o_n, j_n = pm.shape
-    single_x = x_n == 1
-    initial_x = np.asarray(pm.initial_x)
-    initial_y = np.asarray(pm.initial_y)
-    if root is None:           # trials start at (x, initial_y[x]) for the x that b0 holds
+    flat = model
+    block, index, sizes = observed_blocks(model)
+    root = None
+    if not _blocks_pay(sizes, model.num_states, config.block_gain):
+        # b0 itself may span blocks that every later belief stays inside (TagAvoid.pomdp: the
+        # robot's start cell is unknown, and observed from the first step on). Then the first
+        # step is backed up on the flat b0 and the rest is solved as a MOMDP.
+        succ, r0 = root_successors(model)
+        b2, i2, z2 = observed_blocks(model, seeds=[np.nonzero(t > 0)[0] for *_, t in succ])
+        if _blocks_pay(z2, model.num_states, config.block_gain):
+            block, index, sizes = b2, i2, z2
+            mix = sum(pr * t for _, _, pr, t in succ) / model.num_actions
+            root = (succ, r0)
+            model = model.replace(initial_belief=np.asarray(mix, np.float32))
+    if _blocks_pay(sizes, model.num_states, config.block_gain):
+        return (blocks_to_momdp(model, block, index, sizes),
+                _Reduction(flat=flat, flat_map=(block, index, model.num_states), root=root))
+    return as_momdp(model), _Reduction(flat=flat)
+
+
+def _root_starts(prepared: Prepared, red: _Reduction) -> Starts:
+    """Start nodes of the solved MOMDP: the x that b0 holds, or the successors of the flat b0."""
+    initial_x = np.asarray(prepared.initial_x)
+    initial_y = np.asarray(prepared.initial_y)
+    a_n, x_n, y_n = prepared.reward.shape
+    if red.root is None:
         roots = np.nonzero(initial_x > 0)[0].astype(np.int32)
-        root_w = initial_x[roots].astype(np.float64)
-        starts = (roots, initial_y[roots].astype(np.float32))
-    else:                      # ... or at the successors of the flat b0
-        succ, r0 = root
-        block, index = flat_map[0], flat_map[1]
-        s_act = np.asarray([a for a, *_ in succ], np.int32)
-        s_prob = np.asarray([pr for _, _, pr, _ in succ], np.float64)
-        s_x = np.asarray([block[np.argmax(t)] for *_, t in succ], np.int32)
-        s_b = np.zeros((len(succ), y_n), np.float32)
-        for i, (*_, t) in enumerate(succ):
-            s_b[i, index[t > 0]] = t[t > 0]
-        starts = (s_x, s_b)
+        return Starts(x=roots, beliefs=initial_y[roots].astype(np.float32),
+                      weight=initial_x[roots].astype(np.float32),
+                      action=np.full(len(roots), -1, np.int32), root_reward=np.zeros(a_n, np.float32))
+    succ, r0 = red.root
+    block, index = red.flat_map[0], red.flat_map[1]
+    s_b = np.zeros((len(succ), y_n), np.float32)
+    for i, (*_, t) in enumerate(succ):
+        s_b[i, index[t > 0]] = t[t > 0]
+    return Starts(x=np.asarray([block[np.argmax(t)] for *_, t in succ], np.int32), beliefs=s_b,
+                  weight=np.asarray([pr for _, _, pr, _ in succ], np.float32),
+                  action=np.asarray([a for a, *_ in succ], np.int32),
+                  root_reward=np.asarray(r0, np.float32))
 
-    blind = np.asarray(blind_lower(pm))                                    # [A, X, Y]
-    corner = np.asarray(fib_upper(pm)).max(0)                              # [X, Y]
-    scale = float((np.max(pm.reward) - np.min(pm.reward) + 1e-6) / (1 - pm.discount))
-    tol = jnp.asarray(IMPROVE_RTOL * scale, jnp.float32)
-    vec = _initial_vectors(pm, blind, initial_y)
-    pts = (np.zeros((0, y_n), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int32))
-    per_round = trials * depth
-    budget = lambda per_row, most: min(most, 1 << max(int(BUFFER_BYTES // per_row).bit_length() - 1, 0))
-    n_cap = _pow2(max(min(INIT_VECTORS, budget(1, MAX_VECTORS)), budget(8 * y_n, MAX_VECTORS),
-                      len(vec[2]) + 2 * per_round))
-    m_cap = _pow2(max(min(INIT_POINTS, budget(1, MAX_POINTS)), budget(12 * y_n, MAX_POINTS),
-                      2 * per_round))
-    # Per-owner index tables as long as the totals (only the used chunks are ever gathered);
-    # unused for X = 1, whose kernels read the flat buffers.
-    c_cap, p_cap = (1, 1) if single_x else (n_cap, m_cap)
-    st = _build_state(pm, vec, pts, corner, n_cap, c_cap, m_cap, p_cap)
-    key = jax.random.PRNGKey(seed)
+
+_PENDING: list = []
+
+
+@atexit.register
+def _join_pending():
+    # A compilation left running past a timeout must finish before the interpreter exits
+    # (XLA aborts the process if it is torn down mid-compile).
+    for th in _PENDING:
+        th.join()
+
+
+def _before(deadline: float, fn):
+    """fn() run in a worker thread, waited for until the deadline (perf_counter s). -> its result,
+    or None if it is still running then (it finishes in the background; nothing uses it)."""
+    box = {}
+
+    def run():
+        try:
+            box["out"] = fn()
+        except BaseException as err:     # re-raised in the caller
+            box["err"] = err
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    _PENDING.append(th)
+    th.join(max(deadline - time.perf_counter(), 0.0))
+    if "err" in box:
+        raise box["err"]
+    return box.get("out")
+
+
+def _bound(prepared: Prepared, kind: str, q: Array, deadline: float, max_iters: int):
+    """Iterate a bound from q until converged, max_iters or the deadline -> (q, converged).
+    Each call runs a few iterations, more when they are quick; q stays a valid bound."""
+    done, total, chunk = False, 0, 32
+    while not done and total < max_iters:
+        t0 = time.perf_counter()
+        out = _before(deadline, lambda: jax.block_until_ready(
+            bound_iterations(prepared, q, chunk, kind=kind)))
+        if out is None:
+            break
+        q, done = out[0], bool(out[1])
+        total += chunk
+        if time.perf_counter() - t0 < 0.2 and chunk < 1024:
+            chunk *= 2
+        if time.perf_counter() >= deadline:
+            break
+    return q, done
+
+
+# FIB starts from the QMDP bound when A * |prob_obs| exceeds this (its steps cost seconds).
+FIB_QMDP_FIRST = 1 << 24
+
+
+def setup_bounds(prepared: Prepared, deadline: float):
+    """The blind lower bound [A, X, Y] and the corner upper bound [X, Y] within the deadline:
+    blind, then QMDP, then FIB from QMDP (each iterate valid). Past the deadline the trivial
+    bounds R_min / (1 - discount), R_max / (1 - discount) stand in."""
+    gamma = float(np.asarray(prepared.discount))
+    iters = int(max(BOUND_MAX_ITERS, 20.0 / (1.0 - gamma)))
+    now = time.perf_counter()
+    blind, _ = _bound(prepared, "blind", bound_start(prepared, "blind"),
+                      now + 0.5 * max(deadline - now, 0.0), iters)
+    if prepared.singleton_groups:            # FIB = QMDP
+        q, _ = _bound(prepared, "qmdp", bound_start(prepared, "qmdp"), deadline, iters)
+    else:
+        # A FIB step costs A QMDP steps: on large problems QMDP (an upper bound that FIB's
+        # operator only lowers) goes first, so that a deadline leaves a useful bound.
+        q = bound_start(prepared, "fib")
+        if prepared.prob_obs.size * prepared.reward.shape[0] > FIB_QMDP_FIRST:
+            q, _ = _bound(prepared, "qmdp", q, deadline, iters)
+        if time.perf_counter() < deadline:
+            q, _ = _bound(prepared, "fib", q, deadline, iters)
+    return blind, q.max(0)
+
+
+def solve(model, config: Optional[SolverConfig] = None, *, key=None, timeout: float = 60.0,
+          precision: float = 1e-3, progress: Optional[Callable[[dict], None]] = None,
+          seed: Optional[int] = None, trials: Optional[int] = None,
+          depth: Optional[int] = None) -> SolveResult:
+    """Anytime point-based solve. Stops when upper - lower at b0 <= precision or after timeout s.
+
+    model: POMDP or MOMDP. config: SolverConfig (every knob). key: a jax PRNG key; seed=n is
+    kept as an alias for key=jax.random.key(n), and trials= / depth= for the config fields.
+    Returns alpha vectors (lower bound / policy; flat vectors with x = 0 for a POMDP) and the
+    bounds at b0 (for a MOMDP: sum_x p(x) V(x, b_y0(x))). progress(record) is called after
+    every round with the history record (time_s, lower, upper, num_alpha, num_points, capacity).
+    """
+    config = SolverConfig() if config is None else config
+    if trials is not None:
+        config = dataclasses.replace(config, trials=int(trials))
+    if depth is not None:
+        config = dataclasses.replace(config, depth=int(depth))
+    if key is None:
+        key = jax.random.key(0 if seed is None else int(seed))
+    # Full f32 matrix products: GPUs default to TF32 (10-bit mantissa), which is far too coarse
+    # for bound comparisons at 1e-8 of the value scale.
+    with jax.default_matmul_precision("highest"):
+        return _solve(model, config, key, float(timeout), float(precision), progress)
+
+
+def _solve(model, config: SolverConfig, key, timeout, precision, progress) -> SolveResult:
+    start = time.perf_counter()
+    deadline = start + timeout
+    momdp, red = reduce_model(model, config)
+    pm = prepare(momdp)
+    a_n, x_n, y_n, k_n, o_n, j_n = pm.shape
+    config = _resolve(config, float(np.asarray(pm.discount)), y_n)
+    blind, corner = setup_bounds(pm, start + config.setup_share * timeout)
+    starts = _root_starts(pm, red)
+    capacity = capacities(config, pm)
+    st = _host_init(pm, config, np.asarray(blind), np.asarray(corner), starts, capacity, precision)
+    per_round = config.trials * config.depth
     history = []
-    starts_j = tuple(jnp.asarray(v) for v in starts)
-
-    def root_q(v):             # [R] values at the successors -> Q(b0, a) [A]
-        return r0 + pm.discount * np.bincount(s_act, weights=s_prob * v, minlength=a_n)
-
-    def bounds_now():
-        lo, up = _start_bounds(pm, st, *starts_j, single_x=single_x)
-        lo, up = np.asarray(lo, np.float64), np.asarray(up, np.float64)
-        if root is None:
-            return lo, up, float(root_w @ lo), float(root_w @ up)
-        return lo, up, float(root_q(lo).max()), float(root_q(up).max())
-
-    lo_r, up_r, lower, upper = bounds_now()
-    pruned_at = pruned_pts = PRUNE_MIN
+    lower, upper = (float(v) for v in _bounds_jit(pm, st, config=config))
+    pruned_at = pruned_pts = config.prune_min
     round_times, compile_times, compiled = [], [], {}
     while True:
         now = time.perf_counter() - start
-        rec = dict(time_s=now, lower=lower, upper=upper, num_alpha=int(st.ln),
-                   num_points=int(st.pn), capacity=(int(st.lv.shape[0]), int(st.pb.shape[0])))
+        rec = dict(time_s=now, lower=lower, upper=upper, num_alpha=int(st.num_lower),
+                   num_points=int(st.num_upper),
+                   capacity=(int(st.lower_values.shape[0]), int(st.upper_beliefs.shape[0])))
         history.append(rec)
         if progress is not None:
             progress(rec)
         if upper - lower <= precision or now >= timeout:
             break
-        prune = int(st.ln) > PRUNE_GROWTH * pruned_at or int(st.pn) > PRUNE_GROWTH * pruned_pts
-        st = _ensure_room(pm, st, starts, initial_y, per_round, single_x, prune=prune)
+        prune = int(st.num_lower) > config.prune_growth * pruned_at or \
+            int(st.num_upper) > config.prune_growth * pruned_pts
+        st = _ensure_room(pm, st, config, per_round, prune=prune)
         if prune:
-            pruned_at, pruned_pts = max(int(st.ln), PRUNE_MIN), max(int(st.pn), PRUNE_MIN)
+            pruned_at = max(int(st.num_lower), config.prune_min)
+            pruned_pts = max(int(st.num_upper), config.prune_min)
         # A round cannot be interrupted: skip it if it would end past the timeout (estimated by
         # the last round's run time, plus the last compilation when the buffers grew).
-        shapes = (st.lv.shape, st.pb.shape, st.lidx.shape, st.pidx.shape)
+        shapes = (st.lower_values.shape, st.upper_beliefs.shape, st.lower_index.shape,
+                  st.upper_index.shape)
         if round_times and now + round_times[-1] + \
                 (compile_times[-1] if shapes not in compiled else 0.0) > timeout:
             break
-        gap_r = np.maximum(up_r - lo_r, 1e-12)
-        if root is None:       # x0 in proportion to p(x) times the gap at x
-            start_p = root_w * gap_r
-        else:                  # the upper-bound greedy root action, sometimes a plausible other
-            q_lo, q_up = root_q(lo_r), root_q(up_r)
-            w = np.where(q_up >= q_lo.max(), EXPLORE, 0.0)
-            w[np.argmax(q_up)] = 1.0
-            start_p = w[s_act] * s_prob * gap_r
-        start_p = (start_p / start_p.sum()).astype(np.float32)
-        eps = max(KAPPA * (upper - lower), 0.5 * precision)
         key, sub = jax.random.split(key)
-        args = (pm, st, sub, jnp.asarray(start_p), *starts_j, jnp.asarray(eps, jnp.float32), tol)
         if shapes not in compiled:     # compiled ahead of time, so that its time is known apart
             t_compile = time.perf_counter()
-            compiled[shapes] = _round.lower(*args, trials=trials, depth=depth,
-                                            single_x=single_x).compile()
+            exe = _before(deadline, lambda: _step_jit.lower(pm, st, sub, config=config).compile())
+            if exe is None:            # compiling would overrun the timeout: stop here
+                break
+            compiled[shapes] = exe
             compile_times.append(time.perf_counter() - t_compile)
         t_round = time.perf_counter()
-        st, _ = compiled[shapes](*args)
-        lo_r, up_r, lower, upper = bounds_now()
+        if not round_times:   # the first round's cost is unknown: run it on a copy, with a deadline
+            fresh = jax.tree_util.tree_map(jnp.copy, st)
+            out = _before(deadline + 0.05 * timeout,
+                          lambda: jax.block_until_ready(compiled[shapes](pm, fresh, sub)))
+            if out is None:
+                break
+            st = out[0]
+        else:
+            st, _ = compiled[shapes](pm, st, sub)
+        lower, upper = (float(v) for v in _bounds_jit(pm, st, config=config))
         round_times.append(time.perf_counter() - t_round)
 
     if os.environ.get("AVR_SOLVER_DEBUG"):
         print(f"solver: compile {[round(t, 2) for t in compile_times]} s, rounds "
               f"{[round(t, 2) for t in round_times]} s", file=sys.stderr)
-    alphas = _export_alphas(st, flat_map, np.asarray(pm.reward), pm.discount)
-    if root is not None:
-        alphas = _with_root_vector(alphas, flat, succ, r0)
-        lower = float(alphas.values[-1] @ np.asarray(flat.initial_belief, np.float64))
+    alphas = export(pm, st, config)
+    alphas = _to_flat_vectors(alphas, red, np.asarray(pm.reward), float(np.asarray(pm.discount)))
+    if red.root is not None:
+        lower = float(alphas.values[-1] @ np.asarray(red.flat.initial_belief, np.float64))
     return SolveResult(alphas=alphas, lower=lower, upper=upper,
                        time_s=time.perf_counter() - start, num_alpha=alphas.num_vectors,
                        history=history)
 
 
-def _ensure_room(pm: Prepared, st: Bounds, starts, initial_y, per_round: int, single_x: bool,
-                 prune: bool = False) -> Bounds:
+def _host_init(pm: Prepared, config: SolverConfig, blind: np.ndarray, corner: np.ndarray,
+               starts: Starts, capacity, precision: float) -> SolverState:
+    """`init` on the host (NumPy, nothing to compile): the same vectors and layout."""
+    a_n, x_n, y_n = blind.shape
+    vals, acts, owners = [], [], []
+    for x in range(x_n):
+        keep = _dominance_filter(blind[:, x]) if a_n <= 64 else np.ones(a_n, bool)
+        for a in np.nonzero(keep)[0]:
+            vals.append(blind[a, x]); acts.append(a); owners.append(x)
+    owners = np.asarray(owners, np.int32)
+    vec = (np.asarray(vals, np.float32), np.asarray(pm.initial_y)[owners].astype(np.float32),
+           np.asarray(acts, np.int32), owners)
+    pts = (np.zeros((0, y_n), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int32))
+    scale = float((np.max(np.asarray(pm.reward)) - np.min(np.asarray(pm.reward)) + 1e-6)
+                  / (1.0 - float(np.asarray(pm.discount))))
+    j = jnp.asarray
+    template = SolverState(
+        **{f.name: None for f in dataclasses.fields(SolverState)}).replace(
+        corner=j(corner.astype(np.float32)), start_x=j(np.asarray(starts.x, np.int32)),
+        start_beliefs=j(np.asarray(starts.beliefs, np.float32)),
+        start_weight=j(np.asarray(starts.weight, np.float32)),
+        start_action=j(np.asarray(starts.action, np.int32)),
+        root_reward=j(np.asarray(starts.root_reward, np.float32)),
+        target_gap=j(np.float32(precision)), improve_tol=j(np.float32(config.improve_rtol * scale)))
+    return with_contents(template, vec, pts, capacity)
+
+
+def _ensure_room(pm: Prepared, st: SolverState, config: SolverConfig, per_round: int,
+                 prune: bool = False) -> SolverState:
     """Prune and/or grow the buffers so that a round has room (recompiles only on growth).
 
     prune: cap the points per owner now even if there is room (keeps the per-backup cost
     down); vectors are pruned only when their buffer is full or an insertion overflowed.
     Per-owner index tables are as long as the total buffers, so only the totals ever grow."""
-    n_cap, m_cap = st.lv.shape[0], st.pb.shape[0]
-    ln, pn = int(st.ln), int(st.pn)
+    n_cap, m_cap = st.lower_values.shape[0], st.upper_beliefs.shape[0]
+    ln, pn = int(st.num_lower), int(st.num_upper)
     overflow = bool(st.overflow)
     need_l = ln + per_round > n_cap
     need_p = pn + per_round > m_cap
@@ -1017,40 +1513,44 @@ def _ensure_room(pm: Prepared, st: Bounds, starts, initial_y, per_round: int, si
         return st
     vec, pts = _host_contents(st)
     corner = np.asarray(st.corner)
+    starts = (np.asarray(st.start_x), np.asarray(st.start_beliefs))
     if need_p:   # O(points^2): only to avoid growing the buffer (and recompiling)
         pts = _prune_points(pts, corner)
-    if (need_p or prune) and OWNER_POINTS:
-        pts = _newest_points(pts, _owner_points(corner.shape[1]), starts, corner)
+    if (need_p or prune) and config.owner_points:
+        pts = _newest_points(pts, config.owner_point_cap(corner.shape[1]), starts, corner)
     if need_l or overflow:
         # Vectors are pruned only when their buffer is full: the greedy policy needs vectors at
         # beliefs that are no witness (pruning every 1.5x growth made TagAvoid.pomdp's policy
         # simulate to -15 against a lower bound of -6; without it, -5.9 against -5.8).
-        vec = _prune_vectors(vec, pts, starts, initial_y)
-    while len(vec[2]) + per_round > FILL_RATIO * n_cap:
+        vec = _prune_vectors(vec, pts, starts, np.asarray(pm.initial_y))
+    while len(vec[2]) + per_round > config.fill_ratio * n_cap:
         n_cap *= 2
-    while len(pts[1]) + per_round > FILL_RATIO * m_cap:
+    while len(pts[1]) + per_round > config.fill_ratio * m_cap:
         m_cap *= 2
-    c_cap, p_cap = (1, 1) if single_x else (n_cap, m_cap)
-    return _build_state(pm, vec, pts, corner, n_cap, c_cap, m_cap, p_cap)
+    return with_contents(st, vec, pts, (n_cap, m_cap))
 
 
-def _export_alphas(st: Bounds, flat_map, reward, discount: float) -> AlphaVectors:
-    vec, _ = _host_contents(st)
-    lv, _, la, lo = vec
-    if flat_map is None:
-        return AlphaVectors(values=lv.astype(np.float32), action=la.astype(np.int32),
-                            x=lo.astype(np.int32))
-    block, index, s_n = flat_map
-    # Entries outside a vector's block get R_min / (1 - gamma), which the vector's conditional
-    # plan earns at least from any state: the vectors stay valid lower bounds on every belief.
-    # (A corner value such as min_s max_a blind(a, s) would not be: V* at a mixed belief can lie
-    # far below every corner's value.)
-    floor = float(np.min(reward)) / (1.0 - discount)
-    full = np.full((len(la), s_n), floor, np.float32)
-    for i in range(len(la)):
-        states = np.nonzero(block == lo[i])[0]
-        full[i, states] = lv[i, index[states]]
-    return AlphaVectors(values=full, action=la.astype(np.int32), x=np.zeros(len(la), np.int32))
+def _to_flat_vectors(alphas: AlphaVectors, red: _Reduction, reward, discount: float) -> AlphaVectors:
+    """Vectors of the solved MOMDP as vectors of the model given to `solve`."""
+    if red.flat is None:
+        return alphas
+    if red.flat_map is not None:
+        block, index, s_n = red.flat_map
+        lv, la, lo = np.asarray(alphas.values), np.asarray(alphas.action), np.asarray(alphas.x)
+        # Entries outside a vector's block get R_min / (1 - gamma), which the vector's
+        # conditional plan earns at least from any state: the vectors stay valid lower bounds on
+        # every belief. (A corner value such as min_s max_a blind(a, s) would not be: V* at a
+        # mixed belief can lie far below every corner's value.)
+        floor = float(np.min(reward)) / (1.0 - discount)
+        full = np.full((len(la), s_n), floor, np.float32)
+        for i in range(len(la)):
+            states = np.nonzero(block == lo[i])[0]
+            full[i, states] = lv[i, index[states]]
+        alphas = AlphaVectors(values=full, action=la.astype(np.int32),
+                              x=np.zeros(len(la), np.int32))
+    if red.root is not None:
+        alphas = _with_root_vector(alphas, red.flat, *red.root)
+    return alphas
 
 
 def _with_root_vector(alphas: AlphaVectors, flat: POMDP, succ, r0) -> AlphaVectors:
