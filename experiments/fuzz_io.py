@@ -10,9 +10,9 @@ names, broken XML), and runs the command in-process:
                   `avr simulate` does before it compiles anything)
     a few models: `avr solve CASE --timeout 2 --json`
 
-Every case must end with exit 0, or exit 2 and exactly one stderr line `avr: error: ...` naming
-the case's file; never `internal error`, never a traceback, never a second line (a NumPy
-warning counts as one).
+Every case must end with exit 0, or exit 2 and exactly one stderr line
+`avr: error: FILE:LINE: message` naming the case's file and a line of it; never `internal error`,
+never a traceback, never a second line (a NumPy warning counts as one), never a NumPy repr.
 
     python -m experiments.fuzz_io --cases 3000 --seed 0 --solves 6 --out docs/bench/fuzz_io.json
 
@@ -160,7 +160,8 @@ def mutate(data: bytes, kind: str, rnd: random.Random) -> bytes:
             buf[i] = rnd.choice((rnd.randrange(256), buf[i] ^ (1 << rnd.randrange(8))))
         return bytes(buf)
     if kind == "truncate":
-        return data[:rnd.randrange(len(data))]
+        # a third of the cuts fall in the first 128 bytes (headers, comments, XML prologs)
+        return data[:rnd.randrange(min(len(data), 128) if rnd.random() < 1 / 3 else len(data))]
     if kind in ("drop_line", "repeat_line", "swap_lines"):
         lines = _lines(data)
         i = rnd.randrange(len(lines))
@@ -265,7 +266,23 @@ def judge(outcome: Outcome, path: Path, allow_ok_lines=("avr: wrote ", "avr: war
         return f"exit 2 without 'avr: error:': {lines[0][:200]}"
     if str(path) not in lines[0]:
         return f"error does not name the file: {lines[0][:200]}"
+    if not re.match(rf"avr: error: {re.escape(str(path))}:\d+: ", lines[0]):
+        return f"error names no line of the file: {lines[0][:200]}"
+    if "np.float" in lines[0] or "np.int" in lines[0]:
+        return f"error shows a NumPy repr: {lines[0][:200]}"
     return ""
+
+
+def loadable_mutation(seeds, workdir: Path, seed_index: int, rnd: random.Random, tries=50):
+    """A one-number mutation of a seed model that still converts (exit 0), for solve cases;
+    the last one tried when none does."""
+    muts = []
+    for k in range(tries):
+        muts = [("number", rnd.randrange(2 ** 31))]
+        _, out = run_case(seeds, workdir, seed_index, muts, 20_000 + k)
+        if out.code == 0 and not out.failure:
+            break
+    return muts
 
 
 def run_model_case(path: Path, workdir: Path, index: int) -> Outcome:
@@ -368,7 +385,9 @@ def fuzz(cases: int, seed: int, solves: int, shared: Path = SHARED):
         rnd = random.Random(seed)
         tiger = [i for i, s in enumerate(seeds) if s.name == "Tiger.pomdp"][0]
         for j in range(solves):
-            muts = [("number", rnd.randrange(2 ** 31))]
+            # half of them mutated so that they still load (the solver runs), half at random
+            muts = (loadable_mutation(seeds, workdir, tiger, rnd) if j % 2 == 0
+                    else [("number", rnd.randrange(2 ** 31))])
             name, out = run_case(seeds, workdir, tiger, muts, 10_000 + j, solve=True)
             record(name, [list(m) for m in muts], out, solve=True)
         counts["solves"] = solves

@@ -297,7 +297,7 @@ class _Cassandra:
         if prob:
             bad = (arr < 0) | (arr > 1.0 + _PROB_TOL)
             if bad.any():
-                raise self.error(i, f"{what}: probability {arr[bad][0]!r} outside [0, 1]")
+                raise self.error(i, f"{what}: probability {float(arr[bad][0])!r} outside [0, 1]")
         return arr
 
     def prob(self, tok: str, i: int, what: str) -> float:

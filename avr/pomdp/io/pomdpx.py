@@ -493,7 +493,8 @@ class _Pomdpx:
         if prob:
             bad = (vals < 0) | (vals > 1.0 + ROW_SUM_TOL)
             if bad.any():
-                raise self.error(elem.sourceline, f"probability {vals[bad][0]!r} outside [0, 1]")
+                raise self.error(elem.sourceline,
+                                 f"probability {float(vals[bad][0])!r} outside [0, 1]")
         return vals
 
     def check_rows(self, t: _Table, what: str):
