@@ -888,3 +888,113 @@ def test_every_pomdpx_loads(benchmarks_dir, name):
         # 11 x 11 robot cells plus the exit cell are observed, 2^11 rock qualities hidden
         assert isinstance(m, MOMDP) and (m.num_x, m.num_y, m.num_actions) == (122, 2048, 16)
     assert cpu < 20.0, f"{cpu:.2f} s CPU"       # SARSOP: ~37 s for RockSample_11_11
+
+
+# ---------------------------------------------------------------------------------------------
+# Names with spaces, format by content, rewards over observations, structured model errors
+
+def test_pomdpx_names_with_spaces_are_taken_whole(tmp_path):
+    """The POMDPX spec's RockSample example declares `<RewardVar vname="reward rover"/>`; SARSOP
+    takes the name whole. Spaced names (also in Parent lists) give the same model."""
+    spaced = (FACTORED.replace('vname="r1"', 'vname="reward rover"')
+              .replace("<Var>r1</Var>", "<Var>reward rover</Var>")
+              .replace('vnamePrev="p0"', 'vnamePrev="rover  pos 0"')
+              .replace("<Var>p0</Var>", "<Var>rover pos 0</Var>")
+              .replace("<Parent>act p0</Parent>", "<Parent>act rover pos 0</Parent>")
+              .replace("<Parent>p0 h0</Parent>", "<Parent>rover pos 0 h0</Parent>"))
+    assert spaced.count("rover") == 6
+    m = read_pomdpx(write(tmp_path, "spaced.pomdpx", spaced))
+    T, O, R = factored_reference()
+    f = to_flat(m)
+    np.testing.assert_allclose(dense_transition(f), T, atol=1e-7)
+    np.testing.assert_allclose(f.observation, O, atol=1e-7)
+    np.testing.assert_allclose(f.reward, R, atol=1e-6)
+    bad = spaced.replace("<Var>reward rover</Var>", "<Var>reward rover2</Var>")
+    expect_error(write(tmp_path, "bad.pomdpx", bad), line_of(bad, "<Var>reward rover2"),
+                 "must name one variable")
+
+
+def test_pomdpx_reward_over_observation_is_expected_over_every_successor(tmp_path):
+    """A reward Func over (action, observation) only: R(a, s) = sum_s' T sum_o O R(a, o), over
+    every successor (the Cassandra reader once used the first successor only)."""
+    text = FACTORED.replace(
+        "<Func><Var>r2</Var><Parent>p0 h0</Parent>",
+        "<Func><Var>r2</Var><Parent>act o</Parent>").replace(
+        "<Entry><Instance>s1 *</Instance><ValueTable>10</ValueTable></Entry>\n"
+        "<Entry><Instance>s1 b</Instance><ValueTable>20</ValueTable></Entry>",
+        "<Entry><Instance>* hi</Instance><ValueTable>10</ValueTable></Entry>\n"
+        "<Entry><Instance>move lo</Instance><ValueTable>-4</ValueTable></Entry>")
+    m = to_flat(read_pomdpx(write(tmp_path, "ro.pomdpx", text)))
+    T, O, _ = factored_reference()
+    r_ao = np.array([[0.0, 10.0], [-4.0, 10.0]])                       # [a, o]
+    want = np.array([-1.0, -2.0])[:, None] + np.einsum("ast,ato,ao->as", T, O, r_ao)
+    np.testing.assert_allclose(m.reward, want, atol=1e-5)
+
+
+def test_format_told_by_content(tmp_path):
+    from avr.pomdp.io import model_format
+    xml_named_pomdp = write(tmp_path, "f.pomdp", FACTORED)
+    cassandra_named_pomdpx = write(tmp_path, "t.pomdpx", TIGER)
+    bom = tmp_path / "bom.txt"
+    bom.write_bytes(b"\xef\xbb\xbf" + TIGER.encode())
+    assert model_format(xml_named_pomdp) == ".pomdpx"
+    assert model_format(cassandra_named_pomdpx) == ".pomdp"
+    assert isinstance(load_model(xml_named_pomdp), MOMDP)
+    assert_same_flat(load_model(cassandra_named_pomdpx), read_pomdp(write(tmp_path, "t.pomdp",
+                                                                          TIGER)), tol=0)
+    assert model_format(bom) == ".pomdp"
+    junk = write(tmp_path, "junk.pomdp", "\n\nthis is no model\n")
+    expect_error(junk, 3, "unknown model format")
+    expect_error(write(tmp_path, "c.pomdpx", "# only\n#  comments\n"), 1, "only comments")
+    expect_error(write(tmp_path, "oneline.pomdp", "#" * 30), 1, "only comments")
+
+
+def test_single_line_file_with_trailing_comment(tmp_path):
+    """No newline at all and a '#': the comment runs to the end of the data."""
+    expect_error(write(tmp_path, "d.pomdp", "discount: 0.9 # and nothing else"), 1,
+                 "missing 'states:'")
+
+
+def test_model_error_fields_name_array_index_and_value():
+    from avr.pomdp.model import ModelError, make_pomdp
+    t = np.full((2, 3, 3), 1 / 3)
+    o = np.full((2, 3, 2), 0.5)
+    o[1, 2] = [0.5, 0.7]
+    with pytest.raises(ModelError) as info:
+        make_pomdp(transition=t, observation=o, reward=np.zeros((2, 3)), source="m.pomdp")
+    err = info.value
+    assert (err.array, err.index, err.value) == ("observation", (1, 0, 2), pytest.approx(1.2))
+    assert err.axes[0] == "action" and err.axes[2] == "state'"
+    assert str(err).startswith("m.pomdp: ") and err.detail in str(err)
+    t[0, 1] = [0.2, 0.2, 0.2]
+    with pytest.raises(ModelError) as info:
+        make_pomdp(transition=t, observation=np.full((2, 3, 2), 0.5), reward=np.zeros((2, 3)))
+    assert (info.value.array, info.value.index) == ("transition", (0, 0, 1))
+    r = np.zeros((2, 3))
+    r[1, 1] = np.nan
+    with pytest.raises(ModelError) as info:
+        make_pomdp(transition=np.full((2, 3, 3), 1 / 3), observation=np.full((2, 3, 2), 0.5),
+                   reward=r)
+    assert (info.value.array, info.value.index) == ("reward", (1, 0, 1))
+
+
+def test_model_error_line_lookup():
+    from avr.pomdp.io.common import model_error_line
+    from avr.pomdp.model import ModelError
+    lines = {"reward": np.array([[[4, 5, 0]], [[6, 7, 8]]]), "discount": 2}
+    err = ModelError("x", array="reward", index=(1, 0, 2))
+    assert model_error_line(err, lines, 99) == 8
+    assert model_error_line(ModelError("x", array="reward", index=(0, 0, 2)), lines, 99) == 99
+    assert model_error_line(ModelError("x", array="discount"), lines, 99) == 2
+    assert model_error_line(ModelError("x", array="observation", index=(0,)), lines, 99) == 99
+
+
+def test_reward_beyond_float32_names_the_line_that_set_it(tmp_path):
+    text = TIGER + "R: open-left : tiger-right : * : * 1e39\nR: listen : * : * : * -2\n"
+    path = write(tmp_path, "big.pomdp", text)
+    expect_error(path, line_of(text, "1e39"), "does not fit float32")
+    # POMDPX: two Funcs that each fit but sum beyond float32 -> the RewardFunction's line.
+    big = FACTORED.replace("<ValueTable>-1 -2</ValueTable>", "<ValueTable>3e38 3e38</ValueTable>")
+    big = big.replace("<ValueTable>10</ValueTable>", "<ValueTable>3e38</ValueTable>")
+    expect_error(write(tmp_path, "big.pomdpx", big), line_of(big, "<RewardFunction>"),
+                 "does not fit float32")
