@@ -50,3 +50,9 @@ sweep:
   seeds: 1
   timeout: 10.0
 plot_episodes: 4
+# Planner variants re-solved on the same CNN and tests (docs/vpr.md, "Ablations"); one factor each.
+ablations:
+  gamma_0.99: {task.discount: 0.99}
+  undiscounted_cap10: {task.discount: 0.999, task.horizon: 10}
+  obs_pdv_mean: {obs.kind: pdv_mean}
+  grid_frames: {task.refine: 28}

@@ -4,10 +4,13 @@
 
 Per workspace: render the three domains (classifier / planner / test), train the place
 classifier on the classifier domain, estimate O(o | x, c) from planner-domain PDVs, build the
-MOMDP (exported to POMDPX), solve it, and evaluate single / random / proposed on the test domain
-(45 starts x 4 routes). Then a C_b x C_l sweep of the proposed method. Writes DIR/summary.json
-({workspace: {method: {success_rate, mean_observations, mean_travel}}}), table.{csv,md},
-sweep.{csv,md}, details.json, plots, checkpoints and POMDPX models.
+MOMDP (exported to POMDPX), solve it, and evaluate single / random (the paper's) / random_legal /
+random_matched / proposed on the test domain
+(45 starts x 4 routes), then the configured planner ablations and a C_b x C_l sweep of the
+proposed method. Writes DIR/summary.json ({meta, workspaces: {WS: {methods, paired, answer_rule,
+...}}, ablations, sweep}; docs/vpr.md's tables are made from it by experiments.tables_vpr),
+per_test.npz (per-test outcomes), table.{csv,md}, sweep.{csv,md}, details.json, plots,
+checkpoints and POMDPX models.
 """
 from __future__ import annotations
 
@@ -29,7 +32,11 @@ from avr.vpr.obsmodel import ObsConfig
 from avr.vpr.scenes import SEASONS, SceneConfig
 from avr.vpr.task import Costs
 
-METHODS = ("single", "random", "proposed")
+METHODS = ("single", "random", "random_legal", "random_matched", "proposed")
+# Paired comparisons written to summary.json: proposed against each baseline.
+PAIRS = tuple(("proposed", m) for m in METHODS if m != "proposed")
+# Sections an ablation may override: they change the planner, not the images or the CNN.
+ABLATION_SECTIONS = ("obs", "task", "costs", "solver", "mht")
 
 
 class ConfigError(ValueError):
@@ -39,7 +46,8 @@ class ConfigError(ValueError):
 @dataclass(frozen=True)
 class TaskConfig:
     refine: int = 1                  # grid cells per L/8 (G = 8 refine)
-    discount: float = 0.95
+    discount: float = 0.95           # gamma (the paper has none; see docs/vpr.md)
+    horizon: int = 0                 # step cap T in the state (0: none); used with gamma near 1
 
 
 @dataclass(frozen=True)
@@ -104,6 +112,8 @@ class Config:
     nclt: NCLTConfig = field(default_factory=NCLTConfig)
     plot_episodes: int = 4
     cache_dir: str = ".cache/vpr"
+    # {name: {"section.key": value}}: planner variants re-solved on the same CNN and tests
+    ablations: dict = field(default_factory=dict)
 
 
 def _build(cls, data, where: str):
@@ -164,10 +174,36 @@ def load_config(path, overrides=()) -> Config:
         season = getattr(cfg.domains, role)
         if season not in SEASONS:
             raise ConfigError(f"{path}: domains.{role}: unknown season {season!r} (known: {sorted(SEASONS)})")
+    if not isinstance(cfg.ablations, dict):
+        raise ConfigError(f"{path}: ablations: expected a mapping name -> {{section.key: value}}")
+    for name, sets in cfg.ablations.items():
+        apply_overrides(cfg, sets, f"{path}: ablations.{name}")          # raises on a bad key
     if cfg.classifier.num_classes != cfg.scene.num_routes:
         raise ConfigError(f"{path}: classifier.num_classes ({cfg.classifier.num_classes}) must equal "
                           f"scene.num_routes ({cfg.scene.num_routes})")
     return cfg
+
+
+def apply_overrides(cfg: Config, sets, where: str) -> Config:
+    """cfg with dotted overrides {"section.key": value} applied (sections: ABLATION_SECTIONS)."""
+    if not isinstance(sets, dict):
+        raise ConfigError(f"{where}: expected a mapping of section.key: value, got {sets!r}")
+    by_section: dict = {}
+    for key, value in sets.items():
+        parts = str(key).split(".")
+        if len(parts) != 2 or parts[0] not in ABLATION_SECTIONS:
+            raise ConfigError(f"{where}.{key}: expected section.key with section in {ABLATION_SECTIONS}")
+        by_section.setdefault(parts[0], {})[parts[1]] = value
+    out = cfg
+    for section, values in by_section.items():
+        current = getattr(cfg, section)
+        merged = {f.name: getattr(current, f.name) for f in dataclasses.fields(current)}
+        for k in values:
+            if k not in merged:
+                raise ConfigError(f"{where}.{section}.{k}: unknown key (known: {sorted(merged)})")
+        data = {**{k: (list(v) if isinstance(v, tuple) else v) for k, v in merged.items()}, **values}
+        out = dataclasses.replace(out, **{section: _build(type(current), data, f"{where}.{section}")})
+    return out
 
 
 def _log(msg: str) -> None:
@@ -244,7 +280,7 @@ def build_planner(cfg: Config, image_obs: np.ndarray, costs: Costs, timeout: flo
     from avr.vpr.evaluate import Planner
     from avr.vpr.task import Grid, build_momdp
     grid = Grid(cfg.scene.route_length, cfg.task.refine)
-    model = build_momdp(grid, image_obs, costs, cfg.task.discount)
+    model = build_momdp(grid, image_obs, costs, cfg.task.discount, horizon=cfg.task.horizon)
     shape = (model.num_actions, model.num_x, model.num_y, model.num_observations)
     if shape not in _WARM:
         # The solver skips a round that it expects to overrun the timeout, estimating a round
@@ -254,7 +290,8 @@ def build_planner(cfg: Config, image_obs: np.ndarray, costs: Costs, timeout: flo
         _WARM.add(shape)
     res = solve(model, timeout=timeout, precision=cfg.solver.precision, seed=seed)
     planner = Planner(model=model, alphas=res.alphas, image_obs=np.asarray(image_obs, np.float32),
-                      costs=np.asarray(mht.paper_action_costs(costs.image_cost, costs.move_cost)))
+                      costs=np.asarray(mht.paper_action_costs(costs.image_cost, costs.move_cost)),
+                      horizon=cfg.task.horizon)
     return model, res, planner
 
 
@@ -264,8 +301,12 @@ def evaluate_methods(cfg: Config, planner, pdv_test: np.ndarray, seed: int, meth
     from avr.vpr.obsmodel import discretise
     sc = cfg.scene
     domain = EpisodeDomain(obs=np.asarray(discretise(cfg.obs, pdv_test)),
-                        log_pdv=np.log(np.maximum(pdv_test, 1e-12)).astype(np.float32))
+                           log_pdv=np.log(np.maximum(pdv_test, 1e-12)).astype(np.float32))
     routes, starts = test_set(sc.route_length, sc.num_routes, cfg.eval.starts, cfg.eval.spacing)
+    if "random_matched" in methods and "proposed" not in methods:
+        raise ValueError("random_matched needs proposed's image counts: evaluate proposed too")
+    # proposed first: random_matched copies its image count on each test.
+    order = sorted(methods, key=lambda m: (m != "proposed", methods.index(m)))
     out = {m: [] for m in methods}
     traces = {}
     for rep in range(cfg.eval.seeds):
@@ -273,8 +314,9 @@ def evaluate_methods(cfg: Config, planner, pdv_test: np.ndarray, seed: int, meth
         k_h, k_e = jax.random.split(key)
         hyp = hypothesis_starts(k_h, starts, cfg.mht.hypotheses, cfg.mht.spread, sc.route_length)
         keys = jax.random.split(k_e, len(starts))
-        for m in methods:
-            res, trace = run_tests(planner, domain, routes, starts, hyp, keys, method=m,
+        for m in order:
+            targets = out["proposed"][rep]["n_obs"] if m == "random_matched" else None
+            res, trace = run_tests(planner, domain, routes, starts, hyp, keys, targets, method=m,
                                    route_length=sc.route_length, cells=8 * cfg.task.refine,
                                    max_steps=cfg.eval.max_steps)
             out[m].append(jax.tree.map(np.asarray, res))
@@ -404,7 +446,7 @@ def plot_tradeoff(rows: list, summary: dict, path: Path) -> None:
             ax.scatter([r[key] for r in rs], [r["success_rate"] for r in rs], label=f"proposed {ws} sweep")
             for r in rs:
                 ax.annotate(f"({r['image_cost']:g},{r['move_cost']:g})", (r[key], r["success_rate"]), fontsize=7)
-            for m, mk in (("single", "s"), ("random", "^")):
+            for m, mk in (("single", "s"), ("random", "^"), ("random_legal", "v")):
                 if ws in summary:
                     ax.scatter([summary[ws][m][key]], [summary[ws][m]["success_rate"]], marker=mk, s=60,
                                label=f"{m} {ws}")
@@ -435,12 +477,72 @@ def plot_samples(samples: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def paired_tests(results: dict, pairs=PAIRS) -> dict:
+    """{"a_vs_b": {success: McNemar, n_obs / travel: paired differences}} from per-test results."""
+    from avr.stats import compare
+    out = {}
+    for a, b in pairs:
+        if a in results and b in results:
+            fa = {"success": results[a]["correct"], "n_obs": results[a]["n_obs"], "travel": results[a]["travel"]}
+            fb = {"success": results[b]["correct"], "n_obs": results[b]["n_obs"], "travel": results[b]["travel"]}
+            out[f"{a}_vs_{b}"] = compare(fa, fb, success="success", continuous=("n_obs", "travel"))
+    return out
+
+
+def answer_rule_test(result: dict) -> dict:
+    """Belief-argmax answer vs PDV-product answer on the same episodes (McNemar)."""
+    from avr.stats import mcnemar
+    return mcnemar(result["correct_belief"], result["correct"])
+
+
+def _git_commit() -> str:
+    import subprocess
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
+def run_ablations(cfg: Config, prep_by_ws: dict, main_results: dict, log_every=True) -> dict:
+    """Each ablation re-solves the planner with its overrides on the same CNN, PDVs and tests
+    (same seeds, so the same hypotheses), evaluates proposed, and compares it (paired) with the
+    main proposed and with the paper's random."""
+    from avr.vpr.evaluate import summarise
+    from avr.vpr.obsmodel import estimate_observation_model
+    out = {}
+    for name, sets in cfg.ablations.items():
+        var = apply_overrides(cfg, sets, f"ablations.{name}")
+        out[name] = {"overrides": dict(sets), "workspaces": {}}
+        for ws, prep in prep_by_ws.items():
+            wname = f"WS{ws + 1}"
+            image_obs = estimate_observation_model(var.obs, prep["pdv"]["planner"], 8 * var.task.refine)
+            t0 = time.perf_counter()
+            model, res, planner = build_planner(var, image_obs, var.costs, var.solver.timeout, var.seed)
+            solve_s = time.perf_counter() - t0
+            results, _, _ = evaluate_methods(var, planner, prep["pdv"]["test"], cfg.seed + ws,
+                                             methods=("proposed",))
+            r = results["proposed"]
+            both = {"proposed": main_results[ws]["proposed"], "random": main_results[ws]["random"],
+                    "ablation": r}
+            entry = dict(summary=summarise(r), solver=dict(solve_s=solve_s, lower=res.lower, upper=res.upper,
+                                                           num_alpha=res.num_alpha, num_x=model.num_x),
+                         paired=paired_tests(both, (("ablation", "proposed"), ("ablation", "random"))),
+                         answer_rule=answer_rule_test(r))
+            out[name]["workspaces"][wname] = entry
+            sm = entry["summary"]
+            _log(f"ablation {name} {wname}: {sm['success_rate']:.1f}% obs {sm['mean_observations']:.2f} "
+                 f"travel {sm['mean_travel']:.1f}; bounds [{res.lower:.2f}, {res.upper:.2f}] in {solve_s:.0f} s")
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.vpr", description=__doc__.split("\n")[0])
     ap.add_argument("--config", required=True)
     ap.add_argument("--out", required=True)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--no-sweep", action="store_true")
+    ap.add_argument("--no-ablations", action="store_true")
     args = ap.parse_args(argv)
     try:
         cfg = load_config(args.config, args.set)
@@ -458,11 +560,13 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.yaml").write_text(Path(args.config).read_text())
     t_start = time.perf_counter()
-    summary, details, image_obs_by_ws, pdv_test_by_ws = {}, {}, {}, {}
+    table, details, image_obs_by_ws, pdv_test_by_ws = {}, {}, {}, {}
+    workspaces, prep_by_ws, results_by_ws, per_test = {}, {}, {}, {}
     samples = None
     for ws in cfg.workspaces:
         name = f"WS{ws + 1}"
         prep = prepare_workspace(cfg, ws, out)
+        prep_by_ws[ws] = prep
         if samples is None:
             samples = prep["sample"]
         image_obs = estimate_observation_model(cfg.obs, prep["pdv"]["planner"], 8 * cfg.task.refine)
@@ -484,10 +588,23 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         results, traces, (routes, starts) = evaluate_methods(cfg, planner, prep["pdv"]["test"], cfg.seed + ws)
         eval_s = time.perf_counter() - t0
-        summary[name] = {m: summarise(results[m]) for m in METHODS}
+        results_by_ws[ws] = results
+        table[name] = {m: summarise(results[m]) for m in METHODS}
         _log(f"{name}: " + "; ".join(f"{m} {v['success_rate']:.1f}% obs {v['mean_observations']:.2f} "
-                                     f"travel {v['mean_travel']:.1f}" for m, v in summary[name].items())
+                                     f"travel {v['mean_travel']:.1f}" for m, v in table[name].items())
              + f" ({eval_s:.1f} s)")
+        workspaces[name] = dict(
+            methods=table[name], paired=paired_tests(results),
+            answer_rule={m: answer_rule_test(results[m]) for m in METHODS},
+            single_view_accuracy=prep["accuracy"],
+            classifier=dict(train_s=prep["train_s"], final_loss=prep["history"][-1]["loss"],
+                            final_batch_accuracy=prep["history"][-1]["accuracy"]),
+            solver=dict(solve_s=solve_s, lower=res.lower, upper=res.upper, num_alpha=res.num_alpha,
+                        num_x=model.num_x, num_observations=model.num_observations),
+            tests=int(len(results["proposed"]["correct"])))
+        for m in METHODS:
+            for k in ("correct", "correct_belief", "n_obs", "travel", "illegal_end"):
+                per_test[f"{name}/{m}/{k}"] = np.asarray(results[m][k])
         details[name] = dict(single_view_accuracy=prep["accuracy"], classifier_train_s=prep["train_s"],
                              classifier_history=prep["history"], solve_s=solve_s, lower=res.lower,
                              upper=res.upper, num_alpha=res.num_alpha, eval_s=eval_s,
@@ -496,9 +613,26 @@ def main(argv=None) -> int:
         if ws == cfg.workspaces[0] and cfg.plot_episodes > 0:
             plot_beliefs(traces, routes, starts, out / "vpr_beliefs.png", cfg.plot_episodes,
                          cfg.scene.route_length)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    table = write_table(summary, out)
+    summary = dict(meta=dict(config=str(args.config), overrides=list(args.set), commit=_git_commit(),
+                             eval_seeds=cfg.eval.seeds, discount=cfg.task.discount,
+                             horizon=cfg.task.horizon, refine=cfg.task.refine, obs_kind=cfg.obs.kind,
+                             classifier=dataclasses.asdict(cfg.classifier),
+                             date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())),
+                   workspaces=workspaces, ablations={}, sweep=[])
+
+    def write_summary():
+        summary["meta"]["total_s"] = time.perf_counter() - t_start
+        (out / "summary.json").write_text(json.dumps(summary, indent=1))
+
+    write_summary()
+    np.savez_compressed(out / "per_test.npz", **per_test)
+    text = write_table(table, out)
     plot_samples(samples, out / "vpr_domains.png")
+    if cfg.ablations and not args.no_ablations:
+        t0 = time.perf_counter()
+        summary["ablations"] = run_ablations(cfg, prep_by_ws, results_by_ws)
+        details["ablations_s"] = time.perf_counter() - t0
+        write_summary()
     rows = []
     if not args.no_sweep and cfg.sweep.workspaces:
         missing = [w for w in cfg.sweep.workspaces if w not in image_obs_by_ws]
@@ -509,10 +643,12 @@ def main(argv=None) -> int:
         rows = run_sweep(cfg, image_obs_by_ws, pdv_test_by_ws, out)
         details["sweep_s"] = time.perf_counter() - t0
         write_rows(rows, out / "sweep.csv", out / "sweep.md")
-        plot_tradeoff(rows, summary, out / "vpr_tradeoff.png")
+        plot_tradeoff(rows, table, out / "vpr_tradeoff.png")
+        summary["sweep"] = rows
+        write_summary()
     details["total_s"] = time.perf_counter() - t_start
     (out / "details.json").write_text(json.dumps(details, indent=2))
-    print(table)
+    print(text)
     _log(f"done in {details['total_s']:.0f} s -> {out}/summary.json")
     return 0
 

@@ -41,6 +41,32 @@ def test_observation_model_counts_and_smoothing():
     assert (smooth > 0).all()                      # no observation is impossible
 
 
+def test_pdv_mean_rows_are_mean_pdvs():
+    """obs.kind pdv_mean: O(o = k | x, c) is the mean PDV mass on k of the frames nearest x."""
+    rng = np.random.default_rng(4)
+    num_c, length, cells = 4, 50, 8
+    pdv = rng.dirichlet(np.ones(num_c) * 0.7, size=(num_c, length))
+    model = obsmodel.estimate_observation_model(ObsConfig(kind="pdv_mean", prior_weight=0.0), pdv, cells)
+    ref = np.zeros((cells + 1, num_c, num_c))
+    n = np.zeros((cells + 1, num_c))
+    for c in range(num_c):
+        for f in range(length):
+            g = int(np.floor(f * cells / length + 0.5))
+            for k in range(num_c):
+                ref[g, c, k] += pdv[c, f, k]
+            n[g, c] += 1
+    np.testing.assert_allclose(model, ref / n[..., None], rtol=1e-12)
+    # With pseudo-frames the rows move towards the route's mean PDV, by w / (n + w).
+    w = 3.0
+    smooth = obsmodel.estimate_observation_model(ObsConfig(kind="pdv_mean", prior_weight=w), pdv, cells)
+    route_mean = pdv.mean(1)                                            # [C, K]
+    want = (ref + w * route_mean[None]) / (n[..., None] + w)
+    np.testing.assert_allclose(smooth, want, rtol=1e-12)
+    # Test-time symbol is the argmax class.
+    assert obsmodel.num_observations(ObsConfig(kind="pdv_mean"), num_c) == num_c
+    np.testing.assert_array_equal(obsmodel.discretise(ObsConfig(kind="pdv_mean"), pdv), pdv.argmax(-1))
+
+
 def test_score_is_log_of_pdv_product():
     pdvs = np.array([[0.5, 0.3, 0.2], [0.1, 0.6, 0.3], [0.2, 0.5, 0.3]])
     np.testing.assert_allclose(obsmodel.score_log(pdvs), np.log(pdvs.prod(0)))
@@ -48,7 +74,7 @@ def test_score_is_log_of_pdv_product():
 
 
 def test_episode_belief_and_score_match_numpy():
-    """Random-action episodes: belief = Bayes recursion with O(o | x, c); score = PDV product."""
+    """random_legal episodes: belief = Bayes recursion with O(o | x, c); score = PDV product."""
     rng = np.random.default_rng(2)
     num_c, length, o_n = 3, 64, 3
     grid = Grid(length, 1)
@@ -65,7 +91,7 @@ def test_episode_belief_and_score_match_numpy():
     starts = np.array([0.0, 20.0, 40.0, 63.0], np.float32)
     hyp = np.stack([starts, np.clip(starts + 3, 0, length - 1)], 1)        # H = 2
     keys = jax.random.split(jax.random.PRNGKey(0), 4)
-    res, tr = run_tests(planner, domain, routes, starts, hyp, keys, method="random",
+    res, tr = run_tests(planner, domain, routes, starts, hyp, keys, method="random_legal",
                         route_length=length, cells=grid.cells, max_steps=6)
     res, tr = jax.tree.map(np.asarray, (res, tr))
     for e in range(4):

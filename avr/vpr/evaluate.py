@@ -5,8 +5,13 @@ action until a7; the answer is argmax of the PDV product over every image taken 
 scoring function, for all methods). Viewpoint positions are continuous (frames); an image at
 position p is the test-domain frame floor(p) of route c.
 
-* single:   one image at f0, answer at once.
-* random:   uniformly random among the actions a1..a7 allowed (see below) until a7.
+* single:         one image at f0, answer at once.
+* random:         the paper's baseline: uniform over a1..a7 at every step; a move that would take
+                  the robot outside [0, L - 1] ends the episode (the paper's -inf) with the answer
+                  from the images so far (counted in `illegal_end`; no image, no travel).
+* random_legal:   uniform among the actions a1..a7 allowed (see below) until a7.
+* random_matched: uniform among the allowed moves a1..a6 until the episode holds `target` images
+                  (proposed's count on the same test), then a7.
 * proposed: H planners (avr.vpr.mht), one per hypothesised start, vote; each hypothesis keeps its
             own belief over c, updated with the shared real observation through the MOMDP's
             observation model at its own viewpoint (avr.pomdp.belief.momdp_belief_update).
@@ -31,7 +36,7 @@ from flax import struct
 from avr.pomdp.belief import momdp_belief_update
 from avr.pomdp.model import AlphaVectors
 from avr.vpr import mht
-from avr.vpr.task import TERMINATE
+from avr.vpr.task import TERMINATE, state_x
 
 Array = jax.Array
 
@@ -50,6 +55,7 @@ class Planner:
     alphas: AlphaVectors
     image_obs: Array    # [G + 1, C, O_img] O(o | x, c) of one new image (for the first image)
     costs: Array        # [7] action-observation cost of a1..a7 (vote tie-breaking)
+    horizon: int = struct.field(pytree_node=False, default=0)   # task.horizon T (x counts moves)
 
 
 def pad_alphas(alphas: AlphaVectors, n: int) -> AlphaVectors:
@@ -68,9 +74,19 @@ def _normalise(v):
     return jnp.where(s > 0, v / jnp.where(s > 0, s, 1.0), jnp.full_like(v, 1.0 / v.shape[-1]))
 
 
+METHODS = ("single", "random", "random_legal", "random_matched", "proposed")
+
+
 def episode(planner: Planner, domain: EpisodeDomain, route: Array, start: Array, hyp_start: Array,
-            key: Array, *, method: str, route_length: int, cells: int, max_steps: int):
-    """One test. route [], start [] (frame), hyp_start [H] (frames) -> (result dict, trace dict)."""
+            key: Array, target: Array, *, method: str, route_length: int, cells: int, max_steps: int):
+    """One test. route [], start [] (frame), hyp_start [H] (frames), target [] (images, used by
+    random_matched) -> (result dict, trace dict).
+
+    result: correct (PDV-product answer, the paper's), correct_belief (argmax of the belief
+    averaged over hypotheses), answer, n_obs, travel, clamped, illegal_end.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
     num_c = domain.log_pdv.shape[-1]
     num_a = planner.model.reward.shape[0]
     frame0 = jnp.clip(start, 0, route_length - 1).astype(jnp.int32)
@@ -79,34 +95,52 @@ def episode(planner: Planner, domain: EpisodeDomain, route: Array, start: Array,
     belief0 = _normalise(planner.image_obs[g0, :, o0])                                   # [H, C]
     init = dict(offset=jnp.float32(0.0), done=jnp.bool_(method == "single"),
                 n_obs=jnp.int32(1), travel=jnp.float32(0.0), clamped=jnp.int32(0),
-                log_score=domain.log_pdv[route, frame0], belief=belief0)
+                illegal_end=jnp.bool_(False), log_score=domain.log_pdv[route, frame0], belief=belief0)
+    points = cells + 1
+    steps_f = jnp.asarray(mht.STEP_EIGHTHS, jnp.float32) * (route_length / 8.0)          # [7]
 
     def step(carry, inp):
         t, k = inp
         positions = hyp_start + carry["offset"]                                          # [H]
+        legal = jax.vmap(mht.legal_paper_actions, in_axes=(0, None))(positions, route_length).all(0)
         if method == "random":
-            mask = jax.vmap(mht.legal_paper_actions, in_axes=(0, None))(positions, route_length).all(0)
-            action = jax.random.choice(k, mht.NUM_PAPER_ACTIONS, p=mask / mask.sum())
+            action = jax.random.randint(k, (), 0, mht.NUM_PAPER_ACTIONS)
+        elif method == "random_legal":
+            action = jax.random.choice(k, mht.NUM_PAPER_ACTIONS, p=legal / legal.sum())
+        elif method == "random_matched":
+            moves = legal.at[TERMINATE].set(False)
+            moves = moves & (carry["n_obs"] < target)
+            action = jnp.where(moves.any(),
+                               jax.random.choice(k, mht.NUM_PAPER_ACTIONS,
+                                                 p=moves / jnp.maximum(moves.sum(), 1)),
+                               TERMINATE)
         else:
             action, _, _ = mht.hypotheses_step(planner.alphas, positions, carry["belief"],
                                                planner.costs, route_length=route_length,
-                                               cells=cells, num_actions=num_a)
+                                               cells=cells, num_actions=num_a, moves_made=t,
+                                               horizon=planner.horizon)
         action = jnp.where(t >= max_steps, TERMINATE, action).astype(jnp.int32)
         active = ~carry["done"]
-        move = active & (action != TERMINATE)
-        delta = jnp.asarray(mht.STEP_EIGHTHS, jnp.float32)[action] * (route_length / 8.0)
+        # The paper's random: a pick that leaves the route area ends the episode (no image).
+        dest = start + carry["offset"] + steps_f[action]
+        leaves = (action != TERMINATE) & ((dest < 0) | (dest > route_length - 1))
+        illegal = active & leaves if method == "random" else jnp.bool_(False)
+        move = active & (action != TERMINATE) & ~illegal
+        delta = steps_f[action]
         offset = carry["offset"] + jnp.where(move, delta, 0.0)
         true_pos = start + offset
         inside = (true_pos >= 0) & (true_pos <= route_length - 1)
         frame = jnp.clip(jnp.floor(true_pos + 1e-4), 0, route_length - 1).astype(jnp.int32)
         o = domain.obs[route, frame]
-        g = mht.grid_index(positions, route_length, cells)                               # [H]
-        g_next = mht.grid_index(hyp_start + offset, route_length, cells)                 # [H]
+        g = state_x(mht.grid_index(positions, route_length, cells), t, points, planner.horizon, jnp)
+        g_next = state_x(mht.grid_index(hyp_start + offset, route_length, cells), t + 1, points,
+                         planner.horizon, jnp)                                            # [H]
         a_model = jnp.minimum(action, mht.NUM_MOVES - 1)                                 # moves only
         post, _ = jax.vmap(momdp_belief_update, in_axes=(None, 0, 0, None, 0, None))(
             planner.model, g, carry["belief"], a_model, g_next, o)
         new = dict(offset=offset,
-                   done=carry["done"] | (action == TERMINATE),
+                   done=carry["done"] | (action == TERMINATE) | illegal,
+                   illegal_end=carry["illegal_end"] | illegal,
                    n_obs=carry["n_obs"] + move.astype(jnp.int32),
                    travel=carry["travel"] + jnp.where(move, jnp.abs(delta), 0.0),
                    clamped=carry["clamped"] + (move & ~inside).astype(jnp.int32),
@@ -120,18 +154,23 @@ def episode(planner: Planner, domain: EpisodeDomain, route: Array, start: Array,
     keys = jax.random.split(key, max_steps + 1)
     final, trace = jax.lax.scan(step, init, (steps, keys))
     answer = jnp.argmax(final["log_score"])
-    result = dict(correct=(answer == route), answer=answer, n_obs=final["n_obs"],
-                  travel=final["travel"], clamped=final["clamped"])
+    answer_belief = jnp.argmax(final["belief"].mean(0))
+    result = dict(correct=(answer == route), correct_belief=(answer_belief == route), answer=answer,
+                  n_obs=final["n_obs"], travel=final["travel"], clamped=final["clamped"],
+                  illegal_end=final["illegal_end"])
     return result, trace
 
 
 @partial(jax.jit, static_argnames=("method", "route_length", "cells", "max_steps"))
-def run_tests(planner: Planner, domain: EpisodeDomain, routes, starts, hyp_starts, keys, *,
-              method: str, route_length: int, cells: int, max_steps: int):
-    """Vmapped over tests E: routes [E], starts [E], hyp_starts [E, H], keys [E, 2]."""
+def run_tests(planner: Planner, domain: EpisodeDomain, routes, starts, hyp_starts, keys,
+              targets=None, *, method: str, route_length: int, cells: int, max_steps: int):
+    """Vmapped over tests E: routes [E], starts [E], hyp_starts [E, H], keys [E, 2], targets [E]
+    (random_matched's image counts; zeros if None)."""
+    if targets is None:
+        targets = jnp.zeros(routes.shape, jnp.int32)
     fn = partial(episode, method=method, route_length=route_length, cells=cells, max_steps=max_steps)
-    return jax.vmap(fn, in_axes=(None, None, 0, 0, 0, 0))(planner, domain, routes, starts,
-                                                           hyp_starts, keys)
+    return jax.vmap(fn, in_axes=(None, None, 0, 0, 0, 0, 0))(planner, domain, routes, starts,
+                                                              hyp_starts, keys, targets)
 
 
 @partial(jax.jit, static_argnames=("route_length", "cells", "max_steps"))
@@ -140,9 +179,9 @@ def run_sweep(planners: Planner, domain: EpisodeDomain, routes, starts, hyp_star
     """Proposed method for M stacked planners (sweep points): hyp_starts [M, E, H], keys [M, E, 2]."""
     fn = partial(episode, method="proposed", route_length=route_length, cells=cells,
                  max_steps=max_steps)
-    per_test = jax.vmap(fn, in_axes=(None, None, 0, 0, 0, 0))
-    return jax.vmap(per_test, in_axes=(0, None, None, None, 0, 0))(planners, domain, routes, starts,
-                                                                   hyp_starts, keys)[0]
+    per_test = jax.vmap(fn, in_axes=(None, None, 0, 0, 0, 0, None))
+    return jax.vmap(per_test, in_axes=(0, None, None, None, 0, 0, None))(
+        planners, domain, routes, starts, hyp_starts, keys, jnp.int32(0))[0]
 
 
 def test_set(route_length: int, num_classes: int, num_starts: int, spacing: int):
@@ -164,7 +203,13 @@ def hypothesis_starts(key, starts: np.ndarray, num_hyp: int, spread: float, rout
 
 
 def summarise(result) -> dict:
-    """Mean success rate (%), observations and travel (frames) of a result dict of [E] arrays."""
-    return {"success_rate": float(100.0 * np.mean(np.asarray(result["correct"]))),
-            "mean_observations": float(np.mean(np.asarray(result["n_obs"]))),
-            "mean_travel": float(np.mean(np.asarray(result["travel"])))}
+    """Mean success rate (%), observations and travel (frames) of a result dict of [E] arrays;
+    also the belief-argmax answer's success rate and the fraction ended by an illegal pick."""
+    out = {"success_rate": float(100.0 * np.mean(np.asarray(result["correct"]))),
+           "mean_observations": float(np.mean(np.asarray(result["n_obs"]))),
+           "mean_travel": float(np.mean(np.asarray(result["travel"])))}
+    if "correct_belief" in result:
+        out["success_rate_belief"] = float(100.0 * np.mean(np.asarray(result["correct_belief"])))
+    if "illegal_end" in result:
+        out["illegal_end_rate"] = float(100.0 * np.mean(np.asarray(result["illegal_end"])))
+    return out

@@ -92,14 +92,19 @@ def grid_index(position: Array, route_length: int, cells: int) -> Array:
 
 
 def hypotheses_step(alphas, positions: Array, beliefs: Array, costs: Array, *, route_length: int,
-                    cells: int, num_actions: int):
+                    cells: int, num_actions: int, moves_made=0, horizon: int = 0):
     """One MHT decision. positions [H] (frames), beliefs [H, C] -> (action [], votes [H], mask [7]).
+
+    moves_made, horizon: with a step-capped MOMDP (task.horizon = T > 0) the alpha vectors are
+    owned by x = g + (G + 1) min(t, T), t the moves made so far.
 
     An action is allowed only if it is legal under every hypothesis (the robot cannot tell which
     hypothesis is right, so it never risks leaving the route).
     """
     mask = jax.vmap(legal_paper_actions, in_axes=(0, None))(positions, route_length).all(0)   # [7]
     g = grid_index(positions, route_length, cells)                                           # [H]
+    if horizon > 0:
+        g = g + (cells + 1) * jnp.minimum(moves_made, horizon)
     q = jax.vmap(paper_q, in_axes=(None, 0, 0, None))(alphas, g, beliefs, num_actions)       # [H, 7]
     votes = jax.vmap(choose, in_axes=(0, None))(q, mask)                                     # [H]
     return vote(votes, jnp.ones(votes.shape, jnp.float32), costs), votes, mask

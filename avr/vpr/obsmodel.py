@@ -10,6 +10,11 @@ discretised. Choices (config `obs.kind`):
                is most likely but also how confident the network is, so that a confident first
                view can terminate at once.
 
+* "pdv_mean":  the literal reading of Section II-D: o = argmax_c PDV[c] of the new image (O = C),
+               and O(o = k | x, c) = the mean PDV mass on class k of the planner-domain frames
+               nearest x (not a histogram of argmaxes), smoothed towards the route-level mean PDV
+               with `prior_weight` pseudo-frames.
+
 (Alternatives not implemented: the full top-2 ranking, (C!)-sized; a quantised PDV simplex, which
 grows combinatorially; a continuous-observation POMDP, which SARSOP cannot solve.)
 
@@ -32,6 +37,9 @@ from dataclasses import dataclass
 import numpy as np
 
 
+KINDS = ("top1", "top1_conf", "pdv_mean")
+
+
 @dataclass(frozen=True)
 class ObsConfig:
     kind: str = "top1_conf"
@@ -39,8 +47,8 @@ class ObsConfig:
     prior_weight: float = 4.0       # w: pseudo-counts of the route-level histogram
 
     def __post_init__(self):
-        if self.kind not in ("top1", "top1_conf"):
-            raise ValueError(f"obs.kind: expected 'top1' or 'top1_conf', got {self.kind!r}")
+        if self.kind not in KINDS:
+            raise ValueError(f"obs.kind: expected one of {KINDS}, got {self.kind!r}")
         if list(self.edges) != sorted(self.edges) or any(not 0 < e < 1 for e in self.edges):
             raise ValueError(f"obs.edges: expected increasing values in (0, 1), got {self.edges!r}")
         if self.prior_weight < 0:
@@ -49,13 +57,13 @@ class ObsConfig:
 
 def num_observations(cfg: ObsConfig, num_classes: int) -> int:
     """O_img: size of the image observation set."""
-    return num_classes if cfg.kind == "top1" else num_classes * (len(cfg.edges) + 1)
+    return num_classes if cfg.kind in ("top1", "pdv_mean") else num_classes * (len(cfg.edges) + 1)
 
 
 def discretise(cfg: ObsConfig, pdv: np.ndarray, xp=np):
     """PDVs [..., C] -> observation index [...] int32 (xp = numpy or jax.numpy)."""
     label = xp.argmax(pdv, axis=-1)
-    if cfg.kind == "top1":
+    if cfg.kind in ("top1", "pdv_mean"):
         return label.astype(xp.int32)
     conf = xp.max(pdv, axis=-1)
     bins = sum((conf >= e).astype(xp.int32) for e in cfg.edges)
@@ -75,13 +83,20 @@ def estimate_observation_model(cfg: ObsConfig, pdv: np.ndarray, cells: int) -> n
     pdv = np.asarray(pdv, np.float64)
     num_c, length, _ = pdv.shape
     num_o = num_observations(cfg, num_c)
-    obs = discretise(cfg, pdv)                                              # [C, L]
     cell = cell_of_frame(length, cells)                                     # [L]
     counts = np.zeros((cells + 1, num_c, num_o))
-    for c in range(num_c):
-        np.add.at(counts[:, c], (cell, obs[c]), 1.0)
-    route = counts.sum(0)                                                   # [C, O]
-    route = (route + 1.0) / (route.sum(-1, keepdims=True) + num_o)
+    if cfg.kind == "pdv_mean":
+        # Soft counts: each frame adds its whole PDV (mass on every class k), not one argmax.
+        for c in range(num_c):
+            np.add.at(counts[:, c], cell, pdv[c])
+        route = counts.sum(0)
+        route = route / route.sum(-1, keepdims=True)                        # mean PDV of route c
+    else:
+        obs = discretise(cfg, pdv)                                          # [C, L]
+        for c in range(num_c):
+            np.add.at(counts[:, c], (cell, obs[c]), 1.0)
+        route = counts.sum(0)                                               # [C, O]
+        route = (route + 1.0) / (route.sum(-1, keepdims=True) + num_o)
     n = counts.sum(-1, keepdims=True)                                       # [G+1, C, 1]
     w = cfg.prior_weight
     model = (counts + w * route[None]) / np.maximum(n + w, 1e-12)

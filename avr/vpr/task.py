@@ -132,19 +132,36 @@ def momdp_action_names(num_classes: int) -> tuple:
         f"a7_c{c}" for c in range(num_classes))
 
 
+def state_x(g, t, num_points: int, horizon: int, xp=np):
+    """MOMDP x index of grid point g after t moves: g (horizon 0), else g + (G + 1) min(t, T)."""
+    if horizon <= 0:
+        return g
+    return g + num_points * xp.minimum(t, horizon)
+
+
 def build_momdp(grid: Grid, image_observation: np.ndarray, costs: Costs, discount: float,
-                initial_y: np.ndarray | None = None) -> MOMDP:
+                initial_y: np.ndarray | None = None, horizon: int = 0) -> MOMDP:
     """The task MOMDP.
 
     image_observation: [G + 1, K, O_img] p(o | x = grid point, c) of a new image (rows sum to 1).
-    Returns a MOMDP with A = 6 + K actions (a1..a6, a7_c0..a7_c{K-1}), X = G + 2 (grid points and
-    terminal), Y = K, O = O_img + 1 (last = none), deterministic transitions (K = 1 successor slot).
+    Returns a MOMDP with A = 6 + K actions (a1..a6, a7_c0..a7_c{K-1}), Y = K, O = O_img + 1
+    (last = none), deterministic transitions (K = 1 successor slot).
+
+    horizon = 0: X = G + 2 (grid points, terminal). horizon = T > 0 ("step cap"): x also counts the
+    moves made, x = g + (G + 1) t for t = 0..T, X = (G + 1)(T + 1) + 1; at t = T every move is
+    forbidden, so every policy answers within T moves and a discount near 1 gives values within
+    (1 - discount^T) C of the undiscounted ones (the paper has no discount).
     """
     image_observation = np.asarray(image_observation, dtype=np.float64)
     g1, k, o_img = image_observation.shape
     if g1 != grid.num_points:
         raise ValueError(f"image_observation has {g1} viewpoints, grid has {grid.num_points}")
-    num_a, num_x, num_o = NUM_MOVES + k, grid.num_x, o_img + 1
+    if horizon < 0:
+        raise ValueError(f"task.horizon must be >= 0, got {horizon}")
+    layers = horizon + 1
+    num_a, num_o = NUM_MOVES + k, o_img + 1
+    num_x = grid.num_points * layers + 1
+    terminal = num_x - 1
     none = o_img
     next_x = np.zeros((num_a, num_x, k, 1), np.int64)
     next_y = np.broadcast_to(np.arange(k)[None, None, :, None], (num_a, num_x, k, 1)).copy()
@@ -154,39 +171,38 @@ def build_momdp(grid: Grid, image_observation: np.ndarray, costs: Costs, discoun
     observation[..., none] = 1.0                       # default: no image
     bad = forbidden_reward(costs)
     steps = grid.step_cells()
-    for g in range(num_x):
+    for x in range(num_x):
+        g, t = x % grid.num_points, x // grid.num_points
         for a in range(num_a):
-            if g == grid.terminal:                     # absorbing, nothing happens
-                next_x[a, g] = g
+            if x == terminal:                          # absorbing, nothing happens
+                next_x[a, x] = x
                 continue
             if a >= NUM_MOVES:                         # a7_c: answer c, go to terminal
                 c = a - NUM_MOVES
-                next_x[a, g] = grid.terminal
-                reward[a, g] = -costs.penalty_wrong
-                reward[a, g, c] = costs.reward_correct
+                next_x[a, x] = terminal
+                reward[a, x] = -costs.penalty_wrong
+                reward[a, x, c] = costs.reward_correct
                 continue
             dest = g + steps[a]
-            if 0 <= dest <= grid.cells:
-                next_x[a, g] = dest
-                reward[a, g] = -(abs(MOVE_STEPS[a]) * costs.move_cost + costs.image_cost)
+            if 0 <= dest <= grid.cells and (horizon == 0 or t < horizon):
+                x_dest = dest + grid.num_points * (t + 1 if horizon else 0)
+                next_x[a, x] = x_dest
+                reward[a, x] = -(abs(MOVE_STEPS[a]) * costs.move_cost + costs.image_cost)
+                # The observation is conditioned on the end state: a legal move to x' gives an image at x'.
+                observation[a, x_dest] = 0.0
+                observation[a, x_dest, :, :o_img] = image_observation[dest]
             else:                                      # forbidden: stay, no image
-                next_x[a, g] = g
-                reward[a, g] = bad
-    # The observation is conditioned on the end state: a legal move to x' gives an image at x'.
-    for a in range(NUM_MOVES):
-        for g in range(grid.num_points):
-            dest = g + steps[a]
-            if 0 <= dest <= grid.cells:
-                observation[a, dest] = 0.0
-                observation[a, dest, :, :o_img] = image_observation[dest]
-    # observation[a, x'] is conditioned on the end state only, so a forbidden (a, g) that stays at
-    # g sees an image wherever a legal move with the same a ends at g. Harmless: it is never
+                next_x[a, x] = x
+                reward[a, x] = bad
+    # observation[a, x'] is conditioned on the end state only, so a forbidden (a, x) that stays at
+    # x sees an image wherever a legal move with the same a ends at x. Harmless: it is never
     # optimal (see module doc) and the planner masks it.
     initial_x = np.zeros(num_x)
-    initial_x[: grid.num_points] = 1.0 / grid.num_points
+    initial_x[: grid.num_points] = 1.0 / grid.num_points     # t = 0 layer
     if initial_y is None:
         initial_y = np.full(k, 1.0 / k)
-    x_names = tuple(f"x{g}" for g in range(grid.num_points)) + ("done",)
+    x_names = tuple(f"x{x % grid.num_points}" + (f"_t{x // grid.num_points}" if horizon else "")
+                    for x in range(num_x - 1)) + ("done",)
     o_names = tuple(f"o{i}" for i in range(o_img)) + ("none",)
     return make_momdp(next_x, next_y, next_prob, observation, reward, initial_x, initial_y, discount,
                       action_names=momdp_action_names(k), observation_names=o_names,
