@@ -65,8 +65,8 @@ eval:
   runs: 10                     # per target and seed
   seeds: [1, 2, 3]
   random_yaw: true              # target yaw off the 30-degree grid, drawn per seed
-  test_scans: 5
+  test_scans: 4
   horizon: 12
   target_position: [0.0, 0.0]
   target_yaw_deg: 60.0
-  distractors: [[can, 0.05, 0.25, 0.0]]
+  distractors: [[can, 0.0, 0.2, 0.0]]    # on the 10 cm plan grid (eval.plan_grid_m)

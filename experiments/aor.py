@@ -799,6 +799,15 @@ def run_split(cfg: Config, rec, om, planners: Planners, seeds, split: str, specs
     return out
 
 
+def matched_constant(tuning: dict, name: str) -> tuple:
+    """nvp_matched's scan cost: the mean lambda-term over the scans (after the initial one) that
+    planner `name` took in the tuning runs. Returns (mean, number of scans); NaN when none."""
+    terms = np.concatenate([np.asarray(r[name]["scan_term"], np.float64).reshape(-1)
+                            for r in tuning.values()])
+    terms = terms[np.isfinite(terms)]
+    return (float(terms.mean()) if terms.size else float("nan")), int(terms.size)
+
+
 def choose_lambda(cfg: Config, tuning: dict) -> dict:
     """lambda scale with the least mean energy on the tuning runs among those whose class accuracy
     is no lower than nvp_lambda0's there (else the most accurate, then the cheapest)."""
@@ -844,10 +853,8 @@ def run(cfg: Config, out: Path, progress: bool = True, command: str = "") -> dic
                            progress, all_objects=False)
         lam = choose_lambda(cfg, tuning)
         chosen = f"proposed_x{lam['scale']:g}"
-        terms = np.concatenate([r[chosen]["scan_term"].reshape(-1) for r in tuning.values()])
-        terms = terms[np.isfinite(terms)]
-        matched = float(terms.mean()) if terms.size else float("nan")
-        matched_source = f"mean lambda-term of {chosen}'s {terms.size} scans in the tuning runs"
+        matched, count = matched_constant(tuning, chosen)
+        matched_source = f"mean lambda-term of {chosen}'s {count} scans in the tuning runs"
     else:
         lam = dict(scale=1.0, lambda_m=cfg.proposed.lambda_m, lambda_e=cfg.proposed.lambda_e,
                    rule="no tuning seeds: the configured weights")

@@ -148,7 +148,7 @@ class EvalConfig:
     overview_radius: float = 0.9
     # Plans (viewpoint table, policies) are kept for object positions on this grid (m); each
     # object uses the plan of its estimated position snapped to the grid.
-    plan_grid_m: float = 0.05
+    plan_grid_m: float = 0.1
     # Other objects in the scene, [class, x, y, yaw_deg]; all are recognised, object by object.
     distractors: tuple = ()
 
