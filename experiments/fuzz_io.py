@@ -45,7 +45,10 @@ MUTATIONS = ("byte_flip", "truncate", "drop_line", "repeat_line", "swap_lines", 
 
 # Replacement numbers: edge values of every kind the readers must refuse or accept cleanly.
 NUMBERS = ("0", "1", "2", "-1", "0.5", "1.5", "-0", "1e39", "-1e39", "1e-320", "nan", "inf",
-           "-inf", "1e", ".", "0x10", "3", "100000", "7.25", "1.0001", "0.9999", "")
+           "-inf", "1e", ".", "0x10", "3", "100000", "7.25", "1.0001", "0.9999", "",
+           "100000000", "99999999999999999999", "\u00b2", "\u0663", "1_0", "+1", "1e-5")
+# A case slower than this is a failure too (a reader that allocates by a count it was given).
+SLOW_CASE_S = 20.0
 NAMES = ("*", "-", ":", "tiger-middle", "s0", "99", "", "a b", "<", "&amp;", "null", "action",
          "reward", "x_0", "y_1", "obs", "uniform", "identity", "\u00e9")
 
@@ -178,7 +181,7 @@ def mutate(data: bytes, kind: str, rnd: random.Random) -> bytes:
         if not spots:
             return data
         m = rnd.choice(spots)
-        new = rnd.choice(NUMBERS).encode()
+        new = rnd.choice(NUMBERS).encode("utf-8")
         return data[:m.start()] + new + data[m.end():]
     if kind == "name":
         spots = list(_WORD.finditer(data))
@@ -230,11 +233,12 @@ class Outcome:
     failure: str = ""       # empty when the case passed
 
 
-def _call(fn):
+def _call(fn, limit: float = SLOW_CASE_S):
     """fn() -> exit status, with stdout/stderr captured; NumPy warnings are shown (as stderr
     lines) so that the one-line check sees them."""
     import warnings
     err, out = _io.StringIO(), _io.StringIO()
+    started = time.monotonic()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out), \
             warnings.catch_warnings():
         warnings.simplefilter("always")
@@ -242,7 +246,9 @@ def _call(fn):
             code = fn()
         except BaseException as exc:   # noqa: BLE001 - anything escaping the boundary fails
             return Outcome(-1, err.getvalue(), f"escaped {type(exc).__name__}: {exc}")
-    return Outcome(int(code), err.getvalue())
+    elapsed = time.monotonic() - started
+    slow = f"slow case: {elapsed:.1f} s" if elapsed > limit else ""
+    return Outcome(int(code), err.getvalue(), slow)
 
 
 def judge(outcome: Outcome, path: Path, allow_ok_lines=("avr: wrote ", "avr: warning: ",
@@ -310,7 +316,8 @@ def run_policy_case(path: Path, model_path: Path) -> Outcome:
 
 def run_solve_case(path: Path) -> Outcome:
     from avr.cli import main
-    out = _call(lambda: main(["solve", str(path), "--timeout", "2", "--json"]))
+    # compilation counts in the solver's clock but a first compile may take long on a busy CPU
+    out = _call(lambda: main(["solve", str(path), "--timeout", "2", "--json"]), limit=300.0)
     out.failure = judge(out, path)
     return out
 

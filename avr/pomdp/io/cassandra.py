@@ -49,6 +49,9 @@ _EXPAND_LIMIT = 1 << 16
 _MAX_NONZEROS = 40_000_000
 # Largest dense observation tensor [A, S, O] and reward evaluation grid [A, S, K, O] we build.
 _MAX_DENSE = 200_000_000
+# Largest count in `states:` / `actions:` / `observations:` (every array is int64-indexed, and
+# the dense checks above refuse much less in practice).
+_MAX_COUNT = 1 << 31
 # Probabilities above 1 by more than this are rejected at the statement (rows are checked later).
 _PROB_TOL = ROW_SUM_TOL
 
@@ -115,6 +118,37 @@ class _Tokens:
         pos = self.start[ids][:, None] + cols
         mat = self.buf[np.minimum(pos, self.buf.size - 1)]
         return np.where(cols < self.length[ids][:, None], mat, np.uint8(0))
+
+
+def _is_decimal(tok: str) -> bool:
+    """ASCII digits only ('\xb2'.isdigit() is True, but int() refuses it)."""
+    return tok.isascii() and tok.isdigit()
+
+
+class _IndexMap:
+    """token -> index of one kind: a declared name, or a number str(k) with 0 <= k < count
+    (no dict of `count` entries: `states: 100000000` costs nothing until it is checked)."""
+
+    def __init__(self, names: tuple, count: int):
+        self.names = {nm: k for k, nm in enumerate(names)}
+        self.count = count
+
+    def get(self, tok: str, default=None):
+        k = self.names.get(tok)
+        if k is not None:
+            return k
+        if _is_decimal(tok) and (tok == "0" or tok[0] != "0") and int(tok) < self.count:
+            return int(tok)
+        return default
+
+    def __contains__(self, tok: str) -> bool:
+        return self.get(tok) is not None
+
+    def __getitem__(self, tok: str) -> int:
+        k = self.get(tok)
+        if k is None:
+            raise KeyError(tok)
+        return k
 
 
 def _hash_rows(mat: np.ndarray) -> np.ndarray:
@@ -271,10 +305,10 @@ class _Cassandra:
         if tok == "*":
             return None
         idx = self.maps[kind].get(tok)
-        if idx is None and tok.isdigit() and int(tok) < self.sizes[kind]:
+        if idx is None and _is_decimal(tok) and int(tok) < self.sizes[kind]:
             idx = int(tok)          # "007": the lexer reads an integer
         if idx is None:
-            if tok.lstrip("-").isdigit():
+            if _is_decimal(tok.lstrip("-")):
                 raise self.error(i, f"{kind} number {tok} out of range [0, {self.sizes[kind]})")
             raise self.error(i, f"unknown {kind} {tok!r}")
         return idx
@@ -491,10 +525,12 @@ class _Cassandra:
                 raise self.error(i, f"'{kw}:' given twice")
             if not toks:
                 raise self.error(i, f"{kw}: expected a count or a list of names")
-            if len(toks) == 1 and toks[0].isdigit():
+            if len(toks) == 1 and _is_decimal(toks[0]):
                 count, names = int(toks[0]), ()
                 if count < 1:
                     raise self.error(i, f"{kw}: count must be at least 1")
+                if count > _MAX_COUNT:
+                    raise self.error(i, f"{kw}: count {count} is too large (at most {_MAX_COUNT})")
             else:
                 for t in toks:
                     if not _NAME.match(t):
@@ -505,9 +541,7 @@ class _Cassandra:
                 count, names = len(toks), tuple(toks)
             self.sizes[kind] = count
             self.names[kind] = names
-            mapping = {str(k): k for k in range(count)}
-            mapping.update({nm: k for k, nm in enumerate(names)})
-            self.maps[kind] = mapping
+            self.maps[kind] = _IndexMap(names, count)
         else:  # start forms
             if "state" not in self.sizes:
                 raise self.error(i, f"'{kw}:' before 'states:'")

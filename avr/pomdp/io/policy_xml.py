@@ -89,7 +89,8 @@ def read_policy(path) -> AlphaVectors:
                     raise ParseError(path, ent.sourceline, f"unexpected <{ent.tag}> in "
                                                            "<SparseVector>")
                 toks = (ent.text or "").split()
-                if len(toks) != 2 or not toks[0].isdigit() or not _is_float(toks[1]):
+                if len(toks) != 2 or not (toks[0].isascii() and toks[0].isdigit()) \
+                        or not _is_float(toks[1]):
                     raise ParseError(path, ent.sourceline,
                                      f"<Entry> must hold 'index value', got {ent.text!r}")
                 i = int(toks[0])

@@ -283,8 +283,11 @@ class _Pomdpx:
             return names
         if num is not None:
             txt = _text(num).strip()
-            if not txt.isdigit() or int(txt) < 1:
+            if not (txt.isascii() and txt.isdigit()) or int(txt) < 1:
                 raise self.error(num.sourceline, f"<NumValues> {txt!r} is not a positive integer")
+            if int(txt) > _MAX_TABLE:
+                raise self.error(num.sourceline, f"<NumValues> {txt} is too large (at most "
+                                                 f"{_MAX_TABLE} values)")
             return tuple(f"{prefix}{k}" for k in range(int(txt)))
         raise self.error(elem.sourceline, f"<{elem.tag}> needs <ValueEnum> or <NumValues>")
 
