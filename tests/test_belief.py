@@ -57,6 +57,7 @@ def np_update(t, obs, belief, a, o):
 
 def np_momdp_update(model, x, belief, a, x2, o):
     """Dense loop over (y, slot): keep successors landing on x2, weight by O(o | a, x2, y')."""
+    model = jax.tree.map(np.asarray, model)                 # NumPy leaves for the loops
     num_y, k = model.next_prob.shape[2:]
     post = np.zeros(num_y)
     for y in range(num_y):
@@ -211,3 +212,58 @@ def test_update_jits_with_traced_action_and_observation():
     for a, o in [(0, 0), (2, 3), (1, 2)]:
         post, _ = step(model, jnp.asarray(belief), jnp.int32(a), jnp.int32(o))
         np.testing.assert_allclose(np.asarray(post), np_update(t, obs, belief, a, o)[0], atol=TOL)
+
+
+def test_zero_evidence_fallback_is_normalised():
+    # From x = 0 under a = 0, y = 0 moves to x' = 0 and y = 1 to x' = 1, so the predicted mass on
+    # x' = 0 is b(0) = 0.3 < 1; observation 1 is impossible at x' = 0. The posterior must be the
+    # predicted belief normalised (sum 1), not the predicted mass itself (sum 0.3).
+    a, x, y = 1, 2, 2
+    next_x = np.array([[[[0], [1]], [[1], [1]]]])
+    next_y = np.array([[[[1], [0]], [[0], [1]]]])
+    obs = np.zeros((a, x, y, 2))
+    obs[0, 0] = [1.0, 0.0]
+    obs[0, 1] = [0.5, 0.5]
+    model = make_momdp(next_x, next_y, np.ones((a, x, y, 1)), obs, np.zeros((a, x, y)),
+                       np.array([1.0, 0.0]), np.full((x, y), 0.5), 0.9)
+    belief = jnp.asarray([0.3, 0.7])
+    post, ev = momdp_update(model, 0, belief, 0, 0, 1)
+    assert float(ev) == 0.0
+    np.testing.assert_allclose(np.asarray(post), [0.0, 1.0], atol=TOL)   # predicted [0, 0.3] / 0.3
+    # The same step with the possible observation: the filter proper, against the loop.
+    post, ev = momdp_update(model, 0, belief, 0, 0, 0)
+    ref, ev_ref = np_momdp_update(model, 0, np.asarray(belief), 0, 0, 0)
+    np.testing.assert_allclose(np.asarray(post), ref, atol=TOL)
+    assert float(ev) == pytest.approx(ev_ref, abs=TOL) and ev_ref == pytest.approx(0.3)
+    # x' = 0 is unreachable from x = 1: no predicted mass at all, so the prior comes back.
+    post, ev = momdp_update(model, 1, belief, 0, 0, 0)
+    assert float(ev) == 0.0
+    np.testing.assert_allclose(np.asarray(post), np.asarray(belief), atol=TOL)
+
+
+def test_vmap_over_stacked_models_equals_per_model_loop():
+    # Variants of one shape (different T, O, discount) stacked on a leading axis M; one vmapped
+    # filter step per variant equals the loop over variants and the NumPy reference.
+    from avr.pomdp.model import stack
+    rng = np.random.default_rng(6)
+    a, s, o = 3, 5, 4
+    models, dense = [], []
+    for i in range(4):
+        t = rng.random((a, s, s)) + 0.01                     # dense rows: every variant has K = S
+        t /= t.sum(-1, keepdims=True)
+        obs = rng.random((a, s, o)) + 0.05
+        obs /= obs.sum(-1, keepdims=True)
+        models.append(make_pomdp(t, obs, rng.normal(size=(a, s)), 0.9 - 0.05 * i))
+        dense.append((t, obs))
+    stacked = stack(models)
+    beliefs = random_beliefs(rng, 4, s)
+    actions, observations = np.array([0, 2, 1, 2]), np.array([3, 0, 1, 2])
+    post, ev = jax.jit(jax.vmap(belief_update))(stacked, jnp.asarray(beliefs),
+                                                jnp.asarray(actions), jnp.asarray(observations))
+    assert post.shape == (4, s) and ev.shape == (4,)
+    for i, model in enumerate(models):
+        one, ev_one = update(model, jnp.asarray(beliefs[i]), actions[i], observations[i])
+        np.testing.assert_allclose(np.asarray(post[i]), np.asarray(one), atol=1e-7)
+        ref, ev_ref = np_update(*dense[i], beliefs[i], actions[i], observations[i])
+        np.testing.assert_allclose(np.asarray(post[i]), ref, atol=TOL)
+        assert float(ev[i]) == pytest.approx(ev_ref, abs=TOL)

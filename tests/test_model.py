@@ -250,10 +250,117 @@ def test_momdp_to_flat_matches_loop():
     np.testing.assert_allclose(dense_transition(again), t_ref, atol=1e-6)
 
 
-def test_models_are_pytrees_with_static_discount():
+def test_models_are_pytrees_with_jax_leaves_and_discount_leaf():
     import jax
-    model = make_pomdp(**flat_kwargs(np.random.default_rng(15)))
+    import jax.numpy as jnp
+    model = make_pomdp(**flat_kwargs(np.random.default_rng(15)), state_names=tuple("abcde"))
     leaves = jax.tree_util.tree_leaves(model)
-    assert len(leaves) == 5                          # arrays only; discount and names are static
+    assert len(leaves) == 6                          # five arrays and the discount; names static
+    assert all(isinstance(v, jax.Array) for v in leaves)
+    assert model.next_state.dtype == jnp.int32 and model.reward.dtype == jnp.float32
+    assert model.discount.shape == () and model.discount.dtype == jnp.float32
     doubled = jax.tree_util.tree_map(lambda v: v * 2, model)
-    assert doubled.discount == model.discount
+    assert float(doubled.discount) == pytest.approx(1.9)
+    assert doubled.state_names == model.state_names
+    m = make_momdp(**random_momdp_arrays(np.random.default_rng(16)))
+    assert len(jax.tree_util.tree_leaves(m)) == 8 and m.next_x.dtype == jnp.int32
+
+
+# ---- stacking same-shape variants ----------------------------------------------------------------
+
+def _variants(rng, n=3):
+    """n same-shape flat POMDPs that differ in every float leaf (and one in its discount)."""
+    t, obs, r, b0 = random_flat(rng, sparsity=0.0)      # dense rows: every variant has one K
+    out = []
+    for i in range(n):
+        ti = t + rng.random(t.shape) * 0.1
+        out.append(make_pomdp(ti / ti.sum(-1, keepdims=True), obs, r + i, 0.9 - 0.1 * i, b0))
+    return out
+
+
+def test_stack_unstack_round_trip():
+    import jax
+    from avr.pomdp.model import num_variants, select, stack, unstack
+    rng = np.random.default_rng(17)
+    models = _variants(rng)
+    stacked = stack(models)
+    assert num_variants(stacked) == 3
+    assert stacked.next_prob.shape == (3,) + models[0].next_prob.shape
+    assert stacked.discount.shape == (3,)
+    # Size properties read the trailing axes, so they ignore the variant axis.
+    assert (stacked.num_actions, stacked.num_states, stacked.num_observations) == (3, 5, 4)
+    for i, (back, orig) in enumerate(zip(unstack(stacked), models)):
+        assert jax.tree_util.tree_structure(back) == jax.tree_util.tree_structure(orig)
+        for a, b in zip(jax.tree_util.tree_leaves(back), jax.tree_util.tree_leaves(orig)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        np.testing.assert_array_equal(np.asarray(select(stacked, i).reward), np.asarray(orig.reward))
+    # as_momdp / to_flat keep the variant axis and agree with converting one by one.
+    sm = as_momdp(stacked)
+    assert sm.next_prob.shape == (3, 3, 1, 5, models[0].num_successors)
+    for i, orig in enumerate(models):
+        for field in ("next_x", "next_y", "next_prob", "observation", "reward", "initial_x",
+                      "initial_y", "discount"):
+            np.testing.assert_array_equal(np.asarray(getattr(sm, field))[i],
+                                          np.asarray(getattr(as_momdp(orig), field)))
+        back = select(to_flat(sm), i)
+        np.testing.assert_array_equal(np.asarray(back.next_state), np.asarray(orig.next_state))
+        np.testing.assert_array_equal(np.asarray(back.initial_belief),
+                                      np.asarray(orig.initial_belief))
+
+
+def test_stack_refuses_what_does_not_stack():
+    from avr.pomdp.model import AlphaVectors, pad_alphas, stack
+    rng = np.random.default_rng(18)
+    a, b = make_pomdp(**flat_kwargs(rng)), make_pomdp(**flat_kwargs(rng))
+    with pytest.raises(ModelError, match=r"stack: variant 1 has next_state of shape"):
+        stack([a, b])                                 # different K from different sparsity
+    c = a.replace(state_names=tuple("vwxyz"))
+    with pytest.raises(ModelError, match=r"variant 1 has other state_names than variant 0"):
+        stack([a, c])
+    with pytest.raises(ModelError, match=r"variant 1 is a MOMDP, variant 0 a POMDP"):
+        stack([a, as_momdp(a)])
+    with pytest.raises(ModelError, match="got no models"):
+        stack([])
+    small = AlphaVectors(values=np.ones((2, 5), np.float32), action=np.zeros(2, np.int32),
+                         x=np.zeros(2, np.int32))
+    big = AlphaVectors(values=np.ones((3, 5), np.float32), action=np.zeros(3, np.int32),
+                       x=np.zeros(3, np.int32))
+    with pytest.raises(ModelError, match="pad_alphas"):
+        stack([small, big])
+    both = stack([pad_alphas(small, 3), big])
+    assert both.values.shape == (2, 3, 5)
+    np.testing.assert_array_equal(np.asarray(both.valid), [[True, True, False], [True] * 3])
+    with pytest.raises(ModelError, match="has 3 vectors, more than num_vectors=2"):
+        pad_alphas(big, 2)
+
+
+def test_pad_and_drop_padding_round_trip():
+    from avr.pomdp.model import AlphaVectors, drop_padding, pad_alphas
+    rng = np.random.default_rng(19)
+    alphas = AlphaVectors(values=rng.normal(size=(4, 3)).astype(np.float32),
+                          action=np.array([2, 0, 1, 1], np.int32), x=np.array([1, 0, 2, 0], np.int32))
+    padded = pad_alphas(alphas, 7)
+    assert padded.num_vectors == 7 and int(np.asarray(padded.valid).sum()) == 4
+    assert (np.asarray(padded.x)[4:] == -1).all()
+    back = drop_padding(padded)
+    for field in ("values", "action", "x"):
+        np.testing.assert_array_equal(getattr(back, field), getattr(alphas, field))
+
+
+def test_grad_through_model_leaves():
+    # d/dR of the expected immediate reward under b0 is b0 itself for each action, and the
+    # discount is a differentiable leaf: d/dgamma of gamma^3 * (b0 . R_0) by hand.
+    import jax
+    import jax.numpy as jnp
+    model = make_pomdp(**flat_kwargs(np.random.default_rng(20)))
+
+    def value(m):
+        return (m.discount ** 3) * (m.reward @ m.initial_belief).sum()
+
+    grads = jax.grad(value, allow_int=True)(model)      # int index leaves get float0 zeros
+    b0 = np.asarray(model.initial_belief, np.float64)
+    gamma = float(model.discount)
+    np.testing.assert_allclose(np.asarray(grads.reward), np.broadcast_to(gamma ** 3 * b0, (3, 5)),
+                               rtol=1e-5)
+    expect = 3 * gamma ** 2 * float((np.asarray(model.reward, np.float64) @ b0).sum())
+    assert float(grads.discount) == pytest.approx(expect, rel=1e-5)

@@ -56,6 +56,7 @@ def np_best(alphas, x, belief):
 
 def np_lookahead_q(model, alphas, x, belief):
     """Reference: enumerate actions, successors x', observations; filter by hand; V by np_best."""
+    model = jax.tree.map(np.asarray, model)                 # NumPy leaves for the loops
     num_a, num_x, num_y, k = model.next_prob.shape
     q = np.zeros(num_a)
     for a in range(num_a):

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from avr.pomdp.model import AlphaVectors, as_momdp, make_momdp, make_pomdp
-from avr.pomdp.simulate import Z_95, _rollouts, episode_returns, simulate, summarise
+from avr.pomdp.simulate import Z_95, episode_returns, rollout, simulate, summarise
 
 GAMMA = 0.95
 # float32 accumulation of 100 rewards of size <= 100 vs the float64 closed form.
@@ -58,6 +58,11 @@ def tiny_momdp():
 
 # ---- NumPy reference: policy functions and exact evaluation over the true state -------------
 
+def host_momdp(model):
+    """The model as a MOMDP with NumPy leaves (the loops below index it entry by entry)."""
+    return jax.tree.map(np.asarray, as_momdp(model))
+
+
 def np_greedy(model, alphas):
     def act(x, belief):
         owned = np.flatnonzero(np.asarray(alphas.x) == x)
@@ -98,7 +103,7 @@ def np_lookahead(model, alphas):
 
 def exact_return(model, act, horizon):
     """E[sum_t gamma^t R(x_t, y_t, a_t)] by enumerating true successors and observations."""
-    m = as_momdp(model)
+    m = host_momdp(model)
     k = m.next_prob.shape[3]
 
     def go(x, y, belief, t):
@@ -125,7 +130,7 @@ def np_rollout_same_keys(model, act, key, horizon):
     """One episode as a plain Python loop, drawing every random choice with the same JAX keys
     and logits as avr.pomdp.simulate (so the two must agree episode by episode); the policy,
     the filter, the reward bookkeeping and the discounting are NumPy (float64)."""
-    m = as_momdp(model)
+    m = host_momdp(model)
     draw = lambda k, p: int(jax.random.categorical(k, jnp.log(jnp.asarray(p, jnp.float32))))
     key_init, key_run = jax.random.split(key)
     key_x, key_y = jax.random.split(key_init)
@@ -164,14 +169,15 @@ def problem(name):
 
 
 def returns_of(model, alphas, seed, lookahead=False):
-    return episode_returns(model, alphas, jax.random.PRNGKey(seed), episodes=EPISODES,
-                           horizon=HORIZON, lookahead=lookahead)
+    """The jitted public path on raw AlphaVectors (no prepared policy), as float64 NumPy."""
+    return np.asarray(episode_returns(model, alphas, jax.random.PRNGKey(seed), episodes=EPISODES,
+                                      horizon=HORIZON, lookahead=lookahead), np.float64)
 
 
 @pytest.mark.parametrize("name, lookahead", [("tiger", False), ("momdp", True)])
 def test_rollouts_equal_numpy_loop_with_same_keys(name, lookahead):
     model, alphas = problem(name)
-    m = as_momdp(model)
+    m = host_momdp(model)
     act = np_lookahead(m, alphas) if lookahead else np_greedy(m, alphas)
     returns = returns_of(model, alphas, 21, lookahead)
     keys = jax.random.split(jax.random.PRNGKey(21), EPISODES)
@@ -194,7 +200,7 @@ def test_always_listen_tiger_matches_closed_form():
                                              ("momdp", False), ("momdp", True)])
 def test_mean_return_matches_exact_evaluation(name, lookahead):
     model, alphas = problem(name)
-    m = as_momdp(model)
+    m = host_momdp(model)
     act = np_lookahead(m, alphas) if lookahead else np_greedy(m, alphas)
     exact = exact_return(model, act, HORIZON)
     result = simulate(model, alphas, jax.random.PRNGKey(1), episodes=EPISODES, horizon=HORIZON,
@@ -213,7 +219,7 @@ def test_exact_reference_by_hand_on_tiger():
     # steps it only listens (-1 - 0.95); in 3 it opens at t = 2 after two equal hearings
     # (p = 0.85^2 + 0.15^2 = 0.745), winning 10 with probability 0.85^2 / 0.745, else -100.
     model, alphas = problem("tiger")
-    act = np_greedy(as_momdp(model), alphas)
+    act = np_greedy(host_momdp(model), alphas)
     assert exact_return(model, act, 2) == pytest.approx(-1.95)
     p_same = 0.85 ** 2 + 0.15 ** 2
     p_right = 0.85 ** 2 / p_same
@@ -231,12 +237,16 @@ def test_keys_are_consumed_and_runs_are_reproducible():
 
 def test_second_call_does_not_recompile():
     model, alphas = problem("tiger")
-    returns_of(model, alphas, 5)
-    before = _rollouts._cache_size()
-    returns_of(model, alphas, 6)
-    returns_of(make_pomdp(*_tiger_arrays(), GAMMA, np.array([0.5, 0.5]),
-                          state_names=("l", "r")), alphas, 7)       # names are not jit keys
-    assert _rollouts._cache_size() == before
+    sim = lambda m, seed: simulate(m, alphas, jax.random.PRNGKey(seed), episodes=EPISODES,
+                                   horizon=HORIZON)
+    sim(model, 5)
+    before = episode_returns._cache_size()
+    sim(model, 6)
+    sim(make_pomdp(*_tiger_arrays(), GAMMA, np.array([0.5, 0.5]),
+                   state_names=("l", "r")), 7)                    # names are not jit keys
+    # Rewards and the discount are leaves: a variant of another value reuses the program.
+    sim(model.replace(reward=model.reward * 2, discount=model.discount * 0 + 0.5), 8)
+    assert episode_returns._cache_size() == before
 
 
 def test_summary_interval():
@@ -259,6 +269,121 @@ def test_chunked_rollouts_equal_one_batch():
     model, alphas = tiny_momdp()
     whole = returns_of(model, alphas, 7, lookahead=True)        # one vmapped batch
     momdp, policy = as_momdp(model), prepare_policy(model, alphas)
-    chunks = _rollouts(momdp, policy, jax.random.PRNGKey(7), episodes=EPISODES, horizon=HORIZON,
-                       lookahead=True, batch_size=7)              # lax.map over chunks of 7
+    chunks = episode_returns(momdp, policy, jax.random.PRNGKey(7), episodes=EPISODES,
+                             horizon=HORIZON, lookahead=True, batch_size=7)   # lax.map, chunks of 7
     np.testing.assert_allclose(np.asarray(chunks), whole, rtol=1e-6, atol=1e-6)
+
+
+# ---- traceable: jit and vmap over keys, stacked models and policies, gradients ---------------
+# Small sizes: each distinct (shape, episodes, horizon, lookahead) compiles once.
+VMAP_EPISODES = 32
+
+
+def test_vmap_over_keys_equals_per_key_loop():
+    model, alphas = problem("momdp")
+    keys = jax.random.split(jax.random.PRNGKey(30), 5)
+    one = jax.jit(lambda k: rollout(model, alphas, k, horizon=HORIZON, lookahead=True))
+    batched = jax.jit(jax.vmap(lambda k: rollout(model, alphas, k, horizon=HORIZON,
+                                                 lookahead=True)))(keys)
+    loop = np.array([float(one(k)) for k in keys])
+    np.testing.assert_allclose(np.asarray(batched), loop, rtol=1e-6, atol=1e-6)
+    # and each equals the NumPy loop drawing with the same keys
+    m = host_momdp(model)
+    ref = np.array([np_rollout_same_keys(model, np_lookahead(m, alphas), k, HORIZON) for k in keys])
+    np.testing.assert_allclose(loop, ref, rtol=1e-5, atol=1e-3)
+
+
+def _stacked_variants():
+    """Three same-shape MOMDP variants (other rewards, discounts, transition probabilities) and
+    policies of 5, 3 and 4 vectors, padded to one N."""
+    from avr.pomdp.model import pad_alphas, stack
+    model, alphas = tiny_momdp()
+    rng = np.random.default_rng(31)
+    models, policies = [], []
+    for i, n in enumerate((5, 3, 4)):
+        prob = np.asarray(model.next_prob) * (rng.random(model.next_prob.shape) + 0.5)
+        models.append(model.replace(next_prob=jnp.asarray(prob / prob.sum(-1, keepdims=True)),
+                                    reward=model.reward * (1.0 + i) - i,
+                                    discount=jnp.float32(0.9 - 0.2 * i)))
+        keep = rng.permutation(5)[:n]
+        policies.append(AlphaVectors(values=np.asarray(alphas.values)[keep] + i,
+                                     action=np.asarray(alphas.action)[keep],
+                                     x=np.asarray(alphas.x)[keep]))
+    if not all(np.isin([0, 1], p.x).all() for p in policies):  # every x owns a vector
+        raise AssertionError("variant policy leaves an x without vectors")
+    return models, policies, stack(models), stack([pad_alphas(p, 5) for p in policies])
+
+
+@pytest.mark.parametrize("lookahead", [False, True])
+def test_vmap_over_stacked_models_and_policies_equals_loop(lookahead):
+    from functools import partial
+    models, policies, models_m, policies_m = _stacked_variants()
+    key = jax.random.PRNGKey(32)
+    run = partial(episode_returns, episodes=VMAP_EPISODES, horizon=HORIZON, lookahead=lookahead)
+    batched = jax.jit(jax.vmap(run, in_axes=(0, 0, None)))(models_m, policies_m, key)   # [M, E]
+    assert batched.shape == (3, VMAP_EPISODES)
+    for i, (m, p) in enumerate(zip(models, policies)):
+        # the unpadded policy per variant, through the host wrapper's prepared (grouped) form too
+        np.testing.assert_allclose(np.asarray(batched[i]), np.asarray(run(m, p, key)),
+                                   rtol=1e-5, atol=1e-5)
+    assert not np.allclose(np.asarray(batched[0]), np.asarray(batched[1]))   # variants differ
+    # Variant 1 against the NumPy loop with the same keys (padding rows never chosen).
+    m1 = host_momdp(models[1])
+    act = (np_lookahead if lookahead else np_greedy)(m1, policies[1])
+    keys = jax.random.split(key, VMAP_EPISODES)
+    ref = np.array([np_rollout_same_keys(m1, act, keys[e], HORIZON) for e in range(6)])
+    np.testing.assert_allclose(np.asarray(batched[1, :6]), ref, rtol=1e-5, atol=1e-3)
+
+
+def test_discount_leaf_vmaps():
+    # Always listening in Tiger earns -1 a step: sum_t gamma^t = (1 - gamma^T) / (1 - gamma),
+    # for each discount of a vmapped sweep.
+    model = tiger()
+    gammas = jnp.asarray([0.5, 0.8, 0.95, 0.99])
+    run = lambda g: episode_returns(model.replace(discount=g), listen_policy(),
+                                    jax.random.PRNGKey(33), episodes=4, horizon=HORIZON)
+    returns = np.asarray(jax.jit(jax.vmap(run))(gammas))                       # [4, E]
+    g = np.asarray(gammas, np.float64)[:, None]
+    np.testing.assert_allclose(returns, np.broadcast_to(-(1 - g ** HORIZON) / (1 - g), (4, 4)),
+                               atol=SUM_TOL)
+
+
+def np_visits(model, act, key, horizon):
+    """Discounted visit counts sum_t gamma^t [a_t, x_t, y_t] of the same-key NumPy episode."""
+    m = host_momdp(model)
+    counts = np.zeros(m.reward.shape)
+    draw = lambda k, p: int(jax.random.categorical(k, jnp.log(jnp.asarray(p, jnp.float32))))
+    key_init, key_run = jax.random.split(key)
+    key_x, key_y = jax.random.split(key_init)
+    x = draw(key_x, m.initial_x)
+    y = draw(key_y, m.initial_y[x])
+    belief, weight = np.asarray(m.initial_y[x], np.float64), 1.0
+    for t in range(horizon):
+        key_next, key_obs = jax.random.split(jax.random.fold_in(key_run, t))
+        a = act(x, belief)
+        counts[a, x, y] += weight
+        slot = draw(key_next, m.next_prob[a, x, y])
+        x2, y2 = int(m.next_x[a, x, y, slot]), int(m.next_y[a, x, y, slot])
+        o = draw(key_obs, m.observation[a, x2, y2])
+        belief = np_filter(m, x, belief, a, x2, o)
+        x, y, weight = x2, y2, weight * float(m.discount)
+    return counts
+
+
+def test_grad_of_return_wrt_reward_and_discount():
+    # The actions come from the alpha vectors, so the return is linear in R: its gradient is the
+    # discounted visit count of each (a, x, y), and d/dgamma = sum_t t gamma^(t-1) r_t.
+    model, alphas = problem("tiger")
+    m = as_momdp(model)
+    keys = jax.random.split(jax.random.PRNGKey(34), 3)
+    ret = lambda mm, k: rollout(mm, alphas, k, horizon=HORIZON)
+    grad = jax.jit(jax.grad(ret, allow_int=True))
+    act = np_greedy(host_momdp(model), alphas)
+    for k in keys:
+        g = grad(m, k)
+        np.testing.assert_allclose(np.asarray(g.reward), np_visits(model, act, k, HORIZON),
+                                   atol=1e-5)
+        eps = 1e-3                                   # central difference in float32, |d2| small
+        hi = float(ret(m.replace(discount=m.discount + eps), k))
+        lo = float(ret(m.replace(discount=m.discount - eps), k))
+        assert float(g.discount) == pytest.approx((hi - lo) / (2 * eps), rel=2e-2, abs=2e-2)

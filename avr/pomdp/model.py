@@ -9,16 +9,27 @@ are a padded list of (x', y', p) triples — padding slots have p = 0 and point 
 so RockSample_7_8 (12,545 states, K = 1) needs a few hundred KB instead of the 8 GB of a dense
 [A, S, S] tensor.
 
-Construction goes through `make_pomdp` / `make_momdp` (NumPy, host side), which validate every row
-and raise `ModelError` naming the action and state, before anything reaches jit.
+Construction goes through `make_pomdp` / `make_momdp` (NumPy, float64, host side), which validate
+every row and raise `ModelError` naming the action and state, before anything reaches jit.
+
+Leaves are `jax.Array`s: probabilities, rewards, initial beliefs and the discount (a 0-d leaf, so a
+sweep can vmap or differentiate over it) are float32; successor ids are int32. Names are static
+metadata. So a model is vmappable and differentiable as it stands, and `stack(models)` puts
+same-shape variants on a leading axis M (every leaf gains it; `select` / `unstack` undo it). Host
+code that needs NumPy copies takes `np.asarray(model.reward, np.float64)`.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 from flax import struct
+
+Array = jax.Array
 
 # Rows of a stochastic matrix must sum to 1 within this. Files in the wild print 3-6 decimals
 # (Hallway's rows sum to 1 +- 1e-4), so a tighter tolerance rejects real problems.
@@ -55,16 +66,17 @@ class ModelError(ValueError):
 class MOMDP:
     """Mixed-observability POMDP: x observed, y hidden.
 
-    Successor lists are padded to K slots; a slot with next_prob 0 is padding.
+    Successor lists are padded to K slots; a slot with next_prob 0 is padding. A stacked batch of
+    variants (`stack`) has a leading [M] axis on every leaf; the size properties ignore it.
     """
-    next_x: np.ndarray        # [A, X, Y, K] int32   x' of each successor slot
-    next_y: np.ndarray        # [A, X, Y, K] int32   y' of each successor slot
-    next_prob: np.ndarray     # [A, X, Y, K] float32 p(x', y' | x, y, a)
-    observation: np.ndarray   # [A, X, Y, O] float32 p(o | a, x', y')  (end-state conditioned)
-    reward: np.ndarray        # [A, X, Y]    float32 expected immediate reward R(x, y, a)
-    initial_x: np.ndarray     # [X] float32  distribution of the initial observed value
-    initial_y: np.ndarray     # [X, Y] float32  initial belief over y given each x
-    discount: float = struct.field(pytree_node=False)
+    next_x: Array             # [A, X, Y, K] int32   x' of each successor slot
+    next_y: Array             # [A, X, Y, K] int32   y' of each successor slot
+    next_prob: Array          # [A, X, Y, K] float32 p(x', y' | x, y, a)
+    observation: Array        # [A, X, Y, O] float32 p(o | a, x', y')  (end-state conditioned)
+    reward: Array             # [A, X, Y]    float32 expected immediate reward R(x, y, a)
+    initial_x: Array          # [X] float32  distribution of the initial observed value
+    initial_y: Array          # [X, Y] float32  initial belief over y given each x
+    discount: Array           # [] float32  a leaf, so that a sweep can vmap over it
     # Names are metadata for I/O and printing; tuples so that the pytree stays hashable-static.
     action_names: tuple = struct.field(pytree_node=False, default=())
     observation_names: tuple = struct.field(pytree_node=False, default=())
@@ -73,23 +85,23 @@ class MOMDP:
 
     @property
     def num_actions(self) -> int:
-        return int(self.next_prob.shape[0])
+        return int(self.next_prob.shape[-4])
 
     @property
     def num_x(self) -> int:
-        return int(self.next_prob.shape[1])
+        return int(self.next_prob.shape[-3])
 
     @property
     def num_y(self) -> int:
-        return int(self.next_prob.shape[2])
+        return int(self.next_prob.shape[-2])
 
     @property
     def num_successors(self) -> int:
-        return int(self.next_prob.shape[3])
+        return int(self.next_prob.shape[-1])
 
     @property
     def num_observations(self) -> int:
-        return int(self.observation.shape[3])
+        return int(self.observation.shape[-1])
 
     @property
     def num_states(self) -> int:
@@ -98,32 +110,35 @@ class MOMDP:
 
 @struct.dataclass
 class POMDP:
-    """Flat POMDP with padded successor lists (padding slots have next_prob 0)."""
-    next_state: np.ndarray    # [A, S, K] int32   s' of each successor slot
-    next_prob: np.ndarray     # [A, S, K] float32 p(s' | s, a)
-    observation: np.ndarray   # [A, S, O] float32 p(o | s', a)
-    reward: np.ndarray        # [A, S]    float32 expected R(s, a) (over s', o when given R(s,a,s',o))
-    initial_belief: np.ndarray  # [S] float32
-    discount: float = struct.field(pytree_node=False)
+    """Flat POMDP with padded successor lists (padding slots have next_prob 0).
+
+    A stacked batch (`stack`) has a leading [M] axis on every leaf; the size properties ignore it.
+    """
+    next_state: Array         # [A, S, K] int32   s' of each successor slot
+    next_prob: Array          # [A, S, K] float32 p(s' | s, a)
+    observation: Array        # [A, S, O] float32 p(o | s', a)
+    reward: Array             # [A, S]    float32 expected R(s, a) (over s', o when given R(s,a,s',o))
+    initial_belief: Array     # [S] float32
+    discount: Array           # [] float32  a leaf, so that a sweep can vmap over it
     action_names: tuple = struct.field(pytree_node=False, default=())
     observation_names: tuple = struct.field(pytree_node=False, default=())
     state_names: tuple = struct.field(pytree_node=False, default=())
 
     @property
     def num_actions(self) -> int:
-        return int(self.next_prob.shape[0])
+        return int(self.next_prob.shape[-3])
 
     @property
     def num_states(self) -> int:
-        return int(self.next_prob.shape[1])
+        return int(self.next_prob.shape[-2])
 
     @property
     def num_successors(self) -> int:
-        return int(self.next_prob.shape[2])
+        return int(self.next_prob.shape[-1])
 
     @property
     def num_observations(self) -> int:
-        return int(self.observation.shape[2])
+        return int(self.observation.shape[-1])
 
 
 @struct.dataclass
@@ -131,14 +146,23 @@ class AlphaVectors:
     """A value function / policy as alpha vectors, each owned by one observed value x.
 
     For a flat POMDP all vectors have x = 0 and Y = S. This is what SARSOP's .policy file holds.
+    Leaves may be NumPy or jax arrays (kernels take either). Rows with x = -1 are padding, owned by
+    no observed value and so never chosen: `pad_alphas` makes sets of one size N so that policies
+    of several variants `stack`; `drop_padding` removes them again (host side, before export).
     """
-    values: np.ndarray   # [N, Y] float32
-    action: np.ndarray   # [N] int32
-    x: np.ndarray        # [N] int32  observed value the vector belongs to (SARSOP's obsValue)
+    values: Array        # [N, Y] float32
+    action: Array        # [N] int32
+    x: Array             # [N] int32  observed value the vector belongs to (SARSOP's obsValue; -1 padding)
 
     @property
     def num_vectors(self) -> int:
-        return int(self.values.shape[0])
+        """N, padding rows included."""
+        return int(self.values.shape[-2])
+
+    @property
+    def valid(self) -> Array:
+        """[N] bool: rows that are real vectors (x >= 0), not padding."""
+        return self.x >= 0
 
 
 # ----------------------------------------------------------------------------------------------
@@ -265,11 +289,15 @@ def make_momdp(next_x, next_y, next_prob, observation, reward, initial_x, initia
         raise err.with_source(source) from None
     next_prob = _renormalise(next_prob, -1)
     observation = np.where(obs_sum[..., None] > 0, _renormalise(observation, -1), observation)
+    # Validated in float64 above; the model itself holds float32 / int32 device arrays.
     return MOMDP(
-        next_x=next_x.astype(np.int32), next_y=next_y.astype(np.int32),
-        next_prob=next_prob.astype(np.float32), observation=observation.astype(np.float32),
-        reward=reward.astype(np.float32), initial_x=(initial_x / initial_x.sum()).astype(np.float32),
-        initial_y=_renormalise(initial_y, -1).astype(np.float32), discount=float(discount),
+        next_x=jnp.asarray(next_x, jnp.int32), next_y=jnp.asarray(next_y, jnp.int32),
+        next_prob=jnp.asarray(next_prob, jnp.float32),
+        observation=jnp.asarray(observation, jnp.float32),
+        reward=jnp.asarray(reward, jnp.float32),
+        initial_x=jnp.asarray(initial_x / initial_x.sum(), jnp.float32),
+        initial_y=jnp.asarray(_renormalise(initial_y, -1), jnp.float32),
+        discount=jnp.asarray(float(discount), jnp.float32),
         action_names=tuple(action_names), observation_names=tuple(observation_names),
         x_names=tuple(x_names), y_names=tuple(y_names))
 
@@ -332,34 +360,48 @@ def make_pomdp(transition=None, observation=None, reward=None, discount=0.95, in
 
 
 def as_momdp(model) -> MOMDP:
-    """A flat POMDP as a MOMDP with one observed value (X = 1, Y = S); a MOMDP unchanged."""
+    """A flat POMDP as a MOMDP with one observed value (X = 1, Y = S); a MOMDP unchanged.
+
+    The one POMDP -> MOMDP conversion: jnp ops only, so it also runs on traced leaves (inside jit
+    or vmap) and on stacked models (any leading [M] axes are kept).
+    """
     if isinstance(model, MOMDP):
         return model
+    next_state = jnp.asarray(model.next_state)                               # [..., A, S, K]
+    initial_belief = jnp.asarray(model.initial_belief)                       # [..., S]
     return MOMDP(
-        next_x=np.zeros_like(np.asarray(model.next_state))[:, None],
-        next_y=np.asarray(model.next_state)[:, None], next_prob=np.asarray(model.next_prob)[:, None],
-        observation=np.asarray(model.observation)[:, None], reward=np.asarray(model.reward)[:, None],
-        initial_x=np.ones(1, np.float32), initial_y=np.asarray(model.initial_belief)[None],
-        discount=model.discount, action_names=model.action_names,
+        next_x=jnp.expand_dims(jnp.zeros_like(next_state), -3),
+        next_y=jnp.expand_dims(next_state, -3),
+        next_prob=jnp.expand_dims(jnp.asarray(model.next_prob), -3),
+        observation=jnp.expand_dims(jnp.asarray(model.observation), -3),
+        reward=jnp.expand_dims(jnp.asarray(model.reward), -2),
+        initial_x=jnp.ones(initial_belief.shape[:-1] + (1,), initial_belief.dtype),
+        initial_y=jnp.expand_dims(initial_belief, -2),
+        discount=jnp.asarray(model.discount, jnp.float32), action_names=model.action_names,
         observation_names=model.observation_names, x_names=(), y_names=model.state_names)
 
 
 def to_flat(model) -> POMDP:
-    """A MOMDP as a flat POMDP over s = x * Y + y (x-major). A POMDP unchanged."""
+    """A MOMDP as a flat POMDP over s = x * Y + y (x-major). A POMDP unchanged.
+
+    jnp ops only (traceable; leading [M] axes of a stacked model are kept).
+    """
     if isinstance(model, POMDP):
         return model
-    a, x, y, k = model.next_prob.shape
-    nx, ny = np.asarray(model.next_x), np.asarray(model.next_y)
-    b0 = (np.asarray(model.initial_x)[:, None] * np.asarray(model.initial_y)).reshape(x * y)
+    lead = tuple(model.next_prob.shape[:-4])
+    a, x, y, k = model.next_prob.shape[-4:]
+    nx, ny = jnp.asarray(model.next_x), jnp.asarray(model.next_y)
+    initial_x, initial_y = jnp.asarray(model.initial_x), jnp.asarray(model.initial_y)
     names = ()
     if model.x_names and model.y_names:
         names = tuple(f"{xn}_{yn}" for xn in model.x_names for yn in model.y_names)
     return POMDP(
-        next_state=(nx * y + ny).reshape(a, x * y, k).astype(np.int32),
-        next_prob=np.asarray(model.next_prob).reshape(a, x * y, k),
-        observation=np.asarray(model.observation).reshape(a, x * y, -1),
-        reward=np.asarray(model.reward).reshape(a, x * y), initial_belief=b0.astype(np.float32),
-        discount=model.discount, action_names=model.action_names,
+        next_state=(nx * y + ny).reshape(lead + (a, x * y, k)).astype(jnp.int32),
+        next_prob=jnp.asarray(model.next_prob).reshape(lead + (a, x * y, k)),
+        observation=jnp.asarray(model.observation).reshape(lead + (a, x * y, -1)),
+        reward=jnp.asarray(model.reward).reshape(lead + (a, x * y)),
+        initial_belief=(initial_x[..., :, None] * initial_y).reshape(lead + (x * y,)),
+        discount=jnp.asarray(model.discount, jnp.float32), action_names=model.action_names,
         observation_names=model.observation_names, state_names=names)
 
 
@@ -377,3 +419,79 @@ def dense_transition(model) -> np.ndarray:
 def num_parameters(model) -> int:
     """Number of stored floats (for the docs' size comparisons)."""
     return int(sum(np.asarray(v).size for v in (model.next_prob, model.observation, model.reward)))
+
+
+# ----------------------------------------------------------------------------------------------
+# Batches of same-shape variants (a leading axis M on every leaf) and padded policies.
+
+def stack(models: Sequence):
+    """Same-shape variants -> one model whose every leaf has a leading axis [M].
+
+    Works for POMDP, MOMDP and AlphaVectors (pad policies to one N with `pad_alphas` first).
+    Static metadata (names) must match, since a stacked model carries one copy of it: drop names
+    with `.replace(action_names=(), ...)` where they differ. Raises ModelError naming the first
+    variant and field that differ.
+    """
+    models = list(models)
+    if not models:
+        raise ModelError("stack: got no models")
+    first = models[0]
+    if not dataclasses.is_dataclass(first) or not isinstance(first, (POMDP, MOMDP, AlphaVectors)):
+        raise ModelError(f"stack: expected POMDP, MOMDP or AlphaVectors, got {type(first).__name__}")
+    for i, other in enumerate(models[1:], 1):
+        if type(other) is not type(first):
+            raise ModelError(f"stack: variant {i} is a {type(other).__name__}, variant 0 a "
+                             f"{type(first).__name__}")
+        for field in dataclasses.fields(first):
+            a, b = getattr(first, field.name), getattr(other, field.name)
+            if not field.metadata.get("pytree_node", True):
+                if a != b:
+                    raise ModelError(f"stack: variant {i} has other {field.name} than variant 0 "
+                                     f"(static metadata must match; drop the names to stack)",
+                                     array=field.name)
+            elif np.shape(a) != np.shape(b):
+                hint = (": pad the sets to one size with pad_alphas"
+                        if isinstance(first, AlphaVectors) else "")
+                raise ModelError(f"stack: variant {i} has {field.name} of shape {np.shape(b)}, "
+                                 f"variant 0 {np.shape(a)} (variants must have one shape{hint})",
+                                 array=field.name)
+    return jax.tree.map(lambda *leaves: jnp.stack([jnp.asarray(v) for v in leaves]), *models)
+
+
+def num_variants(stacked) -> int:
+    """M, the length of the leading variant axis of a `stack`ed model or policy."""
+    leaves = jax.tree_util.tree_leaves(stacked)
+    if not leaves or np.ndim(leaves[0]) == 0:
+        raise ModelError("num_variants: not a stacked model (no leading variant axis)")
+    return int(np.shape(leaves[0])[0])
+
+
+def select(stacked, index):
+    """Variant `index` of a `stack`ed model or policy (every leaf indexed on its leading axis)."""
+    return jax.tree.map(lambda v: v[index], stacked)
+
+
+def unstack(stacked) -> list:
+    """The inverse of `stack`: a list of M single variants."""
+    return [select(stacked, i) for i in range(num_variants(stacked))]
+
+
+def pad_alphas(alphas: AlphaVectors, num_vectors: int) -> AlphaVectors:
+    """Pad a set to `num_vectors` rows with padding rows (x = -1, values 0, action 0). NumPy."""
+    values = np.asarray(alphas.values, np.float32)
+    extra = int(num_vectors) - values.shape[-2]
+    if extra < 0:
+        raise ModelError(f"pad_alphas: the set has {values.shape[-2]} vectors, more than "
+                         f"num_vectors={num_vectors}")
+    return AlphaVectors(
+        values=np.concatenate([values, np.zeros((extra, values.shape[-1]), np.float32)]),
+        action=np.concatenate([np.asarray(alphas.action, np.int32), np.zeros(extra, np.int32)]),
+        x=np.concatenate([np.asarray(alphas.x, np.int32), np.full(extra, -1, np.int32)]))
+
+
+def drop_padding(alphas: AlphaVectors) -> AlphaVectors:
+    """The real vectors of one set (rows with x >= 0), as NumPy arrays, order kept."""
+    keep = np.asarray(alphas.x) >= 0
+    return AlphaVectors(values=np.asarray(alphas.values, np.float32)[keep],
+                        action=np.asarray(alphas.action, np.int32)[keep],
+                        x=np.asarray(alphas.x, np.int32)[keep])

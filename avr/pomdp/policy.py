@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from avr.pomdp.model import MOMDP, POMDP, AlphaVectors
+from avr.pomdp.model import MOMDP, AlphaVectors, as_momdp, drop_padding
 
 Array = jax.Array
 
@@ -157,9 +157,11 @@ def prepare_policy(model, alphas: AlphaVectors, source: str = "policy",
                    grouped: Optional[bool] = None) -> Policy:
     """Validate alpha vectors against a model and build the lookup tables (host side, NumPy).
 
+    Padding rows (x = -1, see `pad_alphas`) are dropped first.
     grouped None: group by owner x only where that saves >= GROUP_SAVING times the work.
     """
-    momdp = _host_momdp(model)
+    momdp = as_momdp(model)
+    alphas = drop_padding(alphas)
     check_alphas(momdp, alphas, source)
     values = np.asarray(alphas.values, dtype=np.float32)
     action = np.asarray(alphas.action, dtype=np.int32)
@@ -192,9 +194,9 @@ def step_floats(policy: Policy, num_actions: int, num_observations: int, lookahe
 
 def uncovered_x(model, alphas: AlphaVectors) -> list:
     """Observed values reachable from the initial x support that own no alpha vector."""
-    momdp = _host_momdp(model)
+    momdp = as_momdp(model)
     owned = np.zeros(momdp.num_x, bool)
-    owned[np.asarray(alphas.x)] = True
+    owned[np.asarray(drop_padding(alphas).x)] = True
     table, valid = successor_x_sets(momdp)
     seen = np.asarray(momdp.initial_x) > 0
     frontier = seen.copy()
@@ -204,11 +206,6 @@ def uncovered_x(model, alphas: AlphaVectors) -> list:
         frontier = nxt & ~seen
         seen |= nxt
     return [int(i) for i in np.flatnonzero(seen & ~owned)]
-
-
-def _host_momdp(model) -> MOMDP:
-    from avr.pomdp.model import as_momdp
-    return as_momdp(model)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -246,22 +243,11 @@ def best_action(alphas: AlphaLike, x: Array, belief_y: Array) -> Array:
     return _best(alphas, x, belief_y)[1].astype(jnp.int32)
 
 
-def _momdp_view(model) -> MOMDP:
-    """A POMDP as a MOMDP with X = 1, using jnp ops so that it also works on traced arrays."""
-    if isinstance(model, MOMDP):
-        return model
-    return MOMDP(next_x=jnp.zeros_like(model.next_state)[:, None],
-                 next_y=model.next_state[:, None], next_prob=model.next_prob[:, None],
-                 observation=model.observation[:, None], reward=model.reward[:, None],
-                 initial_x=jnp.ones(1, jnp.float32), initial_y=model.initial_belief[None],
-                 discount=model.discount)
-
-
 def lookahead_values(model, alphas: AlphaLike, x: Array, belief_y: Array) -> Array:
     """One-step lookahead Q(a) for every action. belief_y [Y] -> [A]."""
     from avr.pomdp.belief import momdp_predict
 
-    model = jax.tree.map(jnp.asarray, _momdp_view(model))
+    model = as_momdp(model)
     alphas = jax.tree.map(jnp.asarray, alphas)
     num_a, num_x = model.next_prob.shape[:2]
     if isinstance(alphas, Policy):

@@ -1,6 +1,6 @@
-"""Monte-Carlo evaluation of an alpha-vector policy: jitted rollouts, vmapped over episodes.
+"""Monte-Carlo evaluation of an alpha-vector policy: pure, jittable rollouts, vmapped at the edge.
 
-One episode (all on device, `lax.scan` over time):
+One episode (`rollout`, all on device, `lax.scan` over T = horizon steps):
     x0 ~ initial_x, y0 ~ initial_y[x0], the agent's belief b0 = initial_y[x0];
     each step: a = policy(x, b) (greedy alpha vector, or one-step lookahead);
                r = R(x, y, a) for the true state, accumulated as gamma^t r;
@@ -9,6 +9,18 @@ One episode (all on device, `lax.scan` over time):
                b <- momdp_belief_update(x, b, a, x', o);  x <- x'.
 A flat POMDP runs as a MOMDP with X = 1 (`as_momdp`). This is what SARSOP's simulator reports:
 the mean discounted return over episodes with a 95% normal confidence interval.
+
+Layers:
+    rollout(model, alphas, key, *, horizon, lookahead)          -> []   one episode, pure
+    episode_returns(model, alphas, key, *, episodes, horizon,   -> [E]  jitted; E keys split
+                    lookahead, batch_size)                              from `key`, vmapped
+    simulate(model, alphas, key, *, episodes, horizon, lookahead) -> dict  host wrapper: checks,
+                    prepares the policy, picks the batch size, summarises
+`rollout` and `episode_returns` take traced leaves, so they vmap over keys and over `stack`ed
+models and policies (pad the policies to one N with `pad_alphas`), e.g. for M variants:
+    jax.vmap(partial(episode_returns, episodes=E, horizon=T), in_axes=(0, 0, None))  # -> [M, E]
+`alphas` is an AlphaVectors (padding rows x = -1 are never chosen) or a `Policy` from
+`prepare_policy`; only `simulate` validates it against the model.
 
 Keys: the caller's key is split into one key per episode; inside an episode the initial state
 uses one half and step t uses `fold_in(other half, t)`, split into transition and observation keys.
@@ -31,8 +43,14 @@ Array = jax.Array
 Z_95 = 1.96
 
 
-def _episode(model: MOMDP, policy: Policy, key: Array, horizon: int, lookahead: bool) -> Array:
-    """Discounted return of one episode. -> []"""
+def rollout(model, alphas, key: Array, *, horizon: int, lookahead: bool = False) -> Array:
+    """Discounted return sum_t gamma^t R(x_t, y_t, a_t) of one episode of `horizon` steps. -> []
+
+    model: POMDP or MOMDP (one variant); alphas: AlphaVectors or Policy; key: PRNG key.
+    Pure and jittable; differentiable in the model's reward and discount (the actions are
+    chosen from the alpha vectors, so they do not depend on either).
+    """
+    model = as_momdp(model)
     key_init, key_run = jax.random.split(key)
     key_x, key_y = jax.random.split(key_init)
     x0 = jax.random.categorical(key_x, jnp.log(model.initial_x))
@@ -44,9 +62,9 @@ def _episode(model: MOMDP, policy: Policy, key: Array, horizon: int, lookahead: 
         key_step = jax.random.fold_in(key_run, t)
         key_next, key_obs = jax.random.split(key_step)
         if lookahead:
-            action = lookahead_action(model, policy, x, belief)
+            action = lookahead_action(model, alphas, x, belief)
         else:
-            action = best_action(policy, x, belief)
+            action = best_action(alphas, x, belief)
         total = total + weight * model.reward[action, x, y]
         slot = jax.random.categorical(key_next, jnp.log(model.next_prob[action, x, y]))
         x_next = model.next_x[action, x, y, slot]
@@ -55,18 +73,24 @@ def _episode(model: MOMDP, policy: Policy, key: Array, horizon: int, lookahead: 
         belief, _ = momdp_belief_update(model, x, belief, action, x_next, obs)
         return (x_next, y_next, belief, weight * model.discount, total), None
 
-    carry0 = (x0, y0, belief0, jnp.float32(1.0), jnp.float32(0.0))
+    zero = jnp.zeros((), model.reward.dtype)
+    carry0 = (x0, y0, belief0, zero + 1.0, zero)
     (_, _, _, _, total), _ = jax.lax.scan(step, carry0, jnp.arange(horizon))
     return total
 
 
 @partial(jax.jit, static_argnames=("episodes", "horizon", "lookahead", "batch_size"))
-def _rollouts(model: MOMDP, policy: Policy, key: Array, episodes: int, horizon: int,
-              lookahead: bool, batch_size: int) -> Array:
-    """Returns [E]. Episodes run vmapped in chunks of `batch_size` (bounds the temporaries)."""
-    keys = jax.random.split(key, episodes)                                   # [E, 2]
-    run = lambda k: _episode(model, policy, k, horizon, lookahead)
-    if batch_size >= episodes:
+def episode_returns(model, alphas, key: Array, *, episodes: int, horizon: int,
+                    lookahead: bool = False, batch_size: int | None = None) -> Array:
+    """Discounted return of each of `episodes` rollouts (keys split from `key`). -> [E] float32
+
+    Episodes run vmapped, in chunks of `batch_size` when given (bounds the temporaries;
+    `batch_size_for` picks one). Names in the model are static: strip them (as `simulate` does)
+    to share one compiled program between models of one shape.
+    """
+    keys = jax.random.split(key, episodes)                                   # [E] keys
+    run = lambda k: rollout(model, alphas, k, horizon=horizon, lookahead=lookahead)
+    if batch_size is None or batch_size >= episodes:
         return jax.vmap(run)(keys)
     return jax.lax.map(run, keys, batch_size=batch_size)
 
@@ -84,24 +108,7 @@ def batch_size_for(model: MOMDP, policy: Policy, episodes: int, lookahead: bool)
 
 def _as_device_momdp(model) -> MOMDP:
     """as_momdp with names dropped: names are static pytree metadata and would key the jit cache."""
-    m = as_momdp(model)
-    return m.replace(action_names=(), observation_names=(), x_names=(), y_names=())
-
-
-def episode_returns(model, alphas, key: Array, *, episodes: int = 1000, horizon: int = 100,
-                    lookahead: bool = False) -> np.ndarray:
-    """Discounted return of each of `episodes` rollouts of `horizon` steps. -> [episodes] float64.
-
-    `alphas` is an AlphaVectors (validated against the model here) or a prepared `Policy`.
-    """
-    if episodes < 1 or horizon < 0:
-        raise ValueError(f"need episodes >= 1 and horizon >= 0, got {episodes} and {horizon}")
-    momdp = _as_device_momdp(model)
-    policy = alphas if isinstance(alphas, Policy) else prepare_policy(momdp, alphas)
-    batch = batch_size_for(momdp, policy, int(episodes), bool(lookahead))
-    returns = _rollouts(momdp, policy, key, episodes=int(episodes), horizon=int(horizon),
-                        lookahead=bool(lookahead), batch_size=batch)
-    return np.asarray(returns, dtype=np.float64)
+    return as_momdp(model).replace(action_names=(), observation_names=(), x_names=(), y_names=())
 
 
 def summarise(returns: np.ndarray) -> dict:
@@ -117,6 +124,16 @@ def summarise(returns: np.ndarray) -> dict:
 
 def simulate(model, alphas, key: Array, *, episodes: int = 1000, horizon: int = 100,
              lookahead: bool = False) -> dict:
-    """Simulated discounted return: dict(mean, ci_low, ci_high, episodes, std)."""
-    return summarise(episode_returns(model, alphas, key, episodes=episodes, horizon=horizon,
-                                     lookahead=lookahead))
+    """Simulated discounted return: dict(mean, ci_low, ci_high, episodes, std). Host side.
+
+    `alphas` is an AlphaVectors (validated against the model here; PolicyError if it does not
+    fit) or a prepared `Policy`.
+    """
+    if episodes < 1 or horizon < 0:
+        raise ValueError(f"need episodes >= 1 and horizon >= 0, got {episodes} and {horizon}")
+    momdp = _as_device_momdp(model)
+    policy = alphas if isinstance(alphas, Policy) else prepare_policy(momdp, alphas)
+    batch = batch_size_for(momdp, policy, int(episodes), bool(lookahead))
+    returns = episode_returns(momdp, policy, key, episodes=int(episodes), horizon=int(horizon),
+                              lookahead=bool(lookahead), batch_size=batch)
+    return summarise(np.asarray(returns, dtype=np.float64))
