@@ -1,5 +1,5 @@
 # Paper 1 (active VPR), full evaluation: as vpr_small.yaml with 2x supersampled renders, 12 CNN epochs,
-# a finer grid (L/16), 3 evaluation seeds and a 3 x 3 C_b x C_l sweep on every workspace.
+# a finer grid (L/16) and 3 evaluation seeds; no ablations or sweep (those are in vpr_small.yaml).
 seed: 0
 workspaces: [0, 1, 2]
 scene:
@@ -12,21 +12,25 @@ domains:
   classifier: late_spring   # NCLT 2012-05-26
   planner: spring           # NCLT 2012-05-11
   test: early_spring        # NCLT 2012-03-31
-classifier:
+classifier:             # fits its own domain (>= 90 % on its training images, docs/vpr.md)
   arch: vgg_tiny
-  width: 8
-  dense: 64
+  width: 16
+  dense: 128
   input_size: 24
-  epochs: 12
+  epochs: 15
   batch_size: 64
   learning_rate: 0.003
+  dropout: 0.0
+  augment_shift: 1
+  augment_brightness: 0.1
 obs:
   kind: top1_conf
   edges: [0.6, 0.9]
   prior_weight: 4.0
 task:
   refine: 2              # grid of L/16 cells (17 viewpoints)
-  discount: 0.95
+  discount: 0.95         # gamma (the paper has none; swept in the ablations, docs/vpr.md)
+  horizon: 0             # no step cap in the state (eval.max_steps still forces a7)
 costs:
   reward_correct: 100.0  # C_r
   penalty_wrong: 100.0   # C_f
@@ -43,10 +47,10 @@ eval:
   spacing: 5
   max_steps: 10
   seeds: 3
-sweep:
+sweep:                   # no sweep in the full run this session (CPU budget, docs/vpr.md); the small run has one
   image_cost: [0.0, 5.0, 20.0]
   move_cost: [0.0, 15.0, 40.0]
-  workspaces: [0, 1, 2]
+  workspaces: []
   seeds: 1
   timeout: 10.0
 plot_episodes: 4

@@ -12,21 +12,25 @@ domains:
   classifier: late_spring   # NCLT 2012-05-26
   planner: spring           # NCLT 2012-05-11
   test: early_spring        # NCLT 2012-03-31
-classifier:
+classifier:             # fits its own domain (>= 90 % on its training images, docs/vpr.md)
   arch: vgg_tiny
-  width: 8
-  dense: 64
+  width: 16
+  dense: 128
   input_size: 24
-  epochs: 10
+  epochs: 15
   batch_size: 64
   learning_rate: 0.003
+  dropout: 0.0
+  augment_shift: 1
+  augment_brightness: 0.1
 obs:
   kind: top1_conf
   edges: [0.6, 0.9]
   prior_weight: 4.0
 task:
   refine: 1              # grid of L/8 cells (9 viewpoints)
-  discount: 0.95
+  discount: 0.95         # gamma (the paper has none; swept in the ablations, docs/vpr.md)
+  horizon: 0             # no step cap in the state (eval.max_steps still forces a7)
 costs:
   reward_correct: 100.0  # C_r
   penalty_wrong: 100.0   # C_f
@@ -42,7 +46,7 @@ eval:
   starts: 45
   spacing: 5
   max_steps: 10
-  seeds: 1
+  seeds: 3              # evaluation repetitions (hypotheses and random actions re-drawn)
 sweep:
   image_cost: [1.0, 20.0]
   move_cost: [2.0, 40.0]
@@ -53,6 +57,7 @@ plot_episodes: 4
 # Planner variants re-solved on the same CNN and tests (docs/vpr.md, "Ablations"); one factor each.
 ablations:
   gamma_0.99: {task.discount: 0.99}
-  undiscounted_cap10: {task.discount: 0.999, task.horizon: 10}
+  undiscounted_cap10: {task.discount: 0.999, task.horizon: 10, solver.timeout: 90.0}
   obs_pdv_mean: {obs.kind: pdv_mean}
-  grid_frames: {task.refine: 28}
+  grid_fine: {task.refine: 4}
+  grid_frames: {task.refine: 28}   # 225 viewpoints: one per frame (L / 224 frames)

@@ -504,13 +504,15 @@ def _git_commit() -> str:
         return ""
 
 
-def run_ablations(cfg: Config, prep_by_ws: dict, main_results: dict, log_every=True) -> dict:
+def run_ablations(cfg: Config, prep_by_ws: dict, main_results: dict, out: dict | None = None,
+                  on_done=None) -> dict:
     """Each ablation re-solves the planner with its overrides on the same CNN, PDVs and tests
     (same seeds, so the same hypotheses), evaluates proposed, and compares it (paired) with the
-    main proposed and with the paper's random."""
+    main proposed and with the paper's random. Fills `out` as it goes and calls on_done() after
+    each variant (so a long run leaves every finished variant in summary.json)."""
     from avr.vpr.evaluate import summarise
     from avr.vpr.obsmodel import estimate_observation_model
-    out = {}
+    out = {} if out is None else out
     for name, sets in cfg.ablations.items():
         var = apply_overrides(cfg, sets, f"ablations.{name}")
         out[name] = {"overrides": dict(sets), "workspaces": {}}
@@ -533,6 +535,8 @@ def run_ablations(cfg: Config, prep_by_ws: dict, main_results: dict, log_every=T
             sm = entry["summary"]
             _log(f"ablation {name} {wname}: {sm['success_rate']:.1f}% obs {sm['mean_observations']:.2f} "
                  f"travel {sm['mean_travel']:.1f}; bounds [{res.lower:.2f}, {res.upper:.2f}] in {solve_s:.0f} s")
+        if on_done is not None:
+            on_done()
     return out
 
 
@@ -630,7 +634,7 @@ def main(argv=None) -> int:
     plot_samples(samples, out / "vpr_domains.png")
     if cfg.ablations and not args.no_ablations:
         t0 = time.perf_counter()
-        summary["ablations"] = run_ablations(cfg, prep_by_ws, results_by_ws)
+        run_ablations(cfg, prep_by_ws, results_by_ws, out=summary["ablations"], on_done=write_summary)
         details["ablations_s"] = time.perf_counter() - t0
         write_summary()
     rows = []
