@@ -5,21 +5,28 @@
 Stages (each cached under cfg.cache_dir, keyed by a hash of its inputs and of the source of the
 modules it runs, so that a rerun only redoes what changed):
   1. VP-tree recogniser: training views of every class at yaw 0 (avr.aor.classifier);
-  2. observation model Pr(o | v, h) from noisy simulated scans (avr.aor.obsmodel);
-  3. viewpoint table per object position: IK configuration, reachability, J_M = 1/man(q),
-     J_E = ||g(q)||^2 of every planning viewpoint (avr.robot);
-  4. test scans of each evaluation scene (fresh noise seeds, other objects present);
-  5. the MOMDPs of the proposed planner and of NVP solved with the core solver (avr.aor.task,
-     avr.aor.planner);
-then episodes of every method (avr.aor.evaluate), the summary, tables and plots.
+  2. observation model Pr(o | v, h) from noisy simulated scans of the prototypes (avr.aor.obsmodel);
+  3. scene instances per seed: jittered objects, the target's yaw off the hypothesis grid, object
+     positions estimated from overview scans (avr.aor.features.locate_objects);
+  4. viewpoint table per plan position (the estimate snapped to eval.plan_grid_m): IK,
+     reachability, J_M = 1/man(q), J_E = ||g(q)||^2 (avr.robot);
+  5. test scans of each scene instance about each object's estimated position;
+  6. the planners' MOMDPs solved with the core solver (avr.aor.task, avr.aor.planner).
+Protocol: lambda (a scale on both configured weights) is chosen on the tuning seeds and even
+start views (tune.*); nvp_matched's constant scan cost is the chosen planner's mean lambda-term
+there; then every method runs on the evaluation seeds from odd start views, and the Pareto
+sweeps (lambda scales; NVP lambda = 0 plus constant scan costs) on the targets.
 
-Several objects: every object of a scene is recognised object by object (its own belief, its own
-hemisphere of viewpoints, its own episode); summary.json reports the target object of each scene,
-objects.csv every object.
+Methods: proposed (eq. 1), nvp (Atanasov et al.: 1 + great-circle distance per scan, flat loss,
+best alpha vector of a long solve), nvp_lambda0 (avr's planner without lambda terms),
+nvp_matched (nvp_lambda0 plus a constant scan cost equal to proposed's mean lambda-term),
+greedy, random, static.
 
-Writes DIR/summary.json {object: {method: {belief, steps, torque, accuracy, e_loc_cm,
-e_ori_deg}}}, DIR/table1.{md,csv}, DIR/table2.{md,csv}, DIR/objects.csv, DIR/runs.json,
-DIR/fig2_<object>.png, DIR/meta.json (config, command, timings, solver bounds).
+Writes DIR/summary.json (per object and pooled rows with torque_per_scan and final_belief,
+paired tests from avr.stats, the lambda selection, the Pareto points, protocol, solver bounds,
+timings), DIR/table1.{md,csv}, DIR/table2.{md,csv}, DIR/pareto.{csv,png}, DIR/runs.json,
+DIR/fig2_<object>.png. `python -m experiments.tables_aor` turns the committed summaries into
+the tables of docs/aor.md.
 """
 from __future__ import annotations
 
@@ -838,6 +845,7 @@ def run(cfg: Config, out: Path, progress: bool = True, command: str = "") -> dic
     t_start = time.perf_counter()
     timings = {}
     out.mkdir(parents=True, exist_ok=True)
+    commit = _commit()                                  # the code this run started from
     rec, om = build_perception(cfg, progress)
     timings["perception_s"] = time.perf_counter() - t_start
     planners = Planners(cfg, om)
@@ -886,13 +894,14 @@ def run(cfg: Config, out: Path, progress: bool = True, command: str = "") -> dic
                            cfg.eval.runs, progress, all_objects=True)
     timings["evaluation_s"] = time.perf_counter() - t
     timings["total_s"] = time.perf_counter() - t_start
-    summary = write_outputs(cfg, out, om, evaluation, lam, main, front, planners, timings, command)
+    summary = write_outputs(cfg, out, om, evaluation, lam, main, front, planners, timings, command,
+                            commit)
     log(f"done in {timings['total_s']:.1f} s -> {out}")
     return summary
 
 
 def write_outputs(cfg, out: Path, om, evaluation: dict, lam: dict, main: dict, front: dict,
-                  planners: Planners, timings: dict, command: str) -> dict:
+                  planners: Planners, timings: dict, command: str, commit: str = "") -> dict:
     from avr.aor import objects
     targets = [(k, v) for k, v in evaluation.items() if k[2] == 0]
     methods = list(main)
@@ -941,7 +950,7 @@ def write_outputs(cfg, out: Path, om, evaluation: dict, lam: dict, main: dict, f
                       position_estimate_error_cm=dict(mean=100 * float(np.mean(est_err)),
                                                       max=100 * float(np.max(est_err))),
                       plan_positions=sorted({str(t["key"]) for t in truth})),
-        solver=planners.info, timings=timings, command=command, commit=_commit(),
+        solver=planners.info, timings=timings, command=command, commit=commit,
         model=dict(hypotheses=om.hyps.num, observations=om.num_observations,
                    classes=[objects.class_names()[c] for c in om.class_ids]))
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=json_default))
@@ -963,7 +972,11 @@ def write_outputs(cfg, out: Path, om, evaluation: dict, lam: dict, main: dict, f
 
 
 def _commit() -> str:
+    """HEAD of the checkout (AVR_COMMIT when set: a run from an exported copy of a commit)."""
+    import os
     import subprocess
+    if os.environ.get("AVR_COMMIT"):
+        return os.environ["AVR_COMMIT"]
     try:
         return subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True,
                               text=True, timeout=10).stdout.strip()
