@@ -194,7 +194,8 @@ def mutate(data: bytes, kind: str, rnd: random.Random) -> bytes:
             new = rnd.choice(NAMES).encode("utf-8")
         elif choice == 1:                                      # drop or double a character
             i = rnd.randrange(len(word))
-            new = word[:i] + word[i + 1:] if rnd.random() < 0.5 else word[:i] + word[i:i + 1] + word[i:]
+            new = (word[:i] + word[i + 1:] if rnd.random() < 0.5
+                   else word[:i] + word[i:i + 1] + word[i:])
         else:                                                  # another word of the file
             new = rnd.choice(spots).group()
         return data[:m.start()] + new + data[m.end():]

@@ -943,6 +943,8 @@ def test_format_told_by_content(tmp_path):
     assert_same_flat(load_model(cassandra_named_pomdpx), read_pomdp(write(tmp_path, "t.pomdp",
                                                                           TIGER)), tol=0)
     assert model_format(bom) == ".pomdp"
+    long_header = write(tmp_path, "long.dat", "#" * 70_000 + "\n" + TIGER)
+    assert model_format(long_header) == ".pomdp"
     junk = write(tmp_path, "junk.pomdp", "\n\nthis is no model\n")
     expect_error(junk, 3, "unknown model format")
     expect_error(write(tmp_path, "c.pomdpx", "# only\n#  comments\n"), 1, "only comments")

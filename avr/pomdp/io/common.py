@@ -44,6 +44,9 @@ def sniff_format(path) -> str:
         return ".pomdpx"
     # A Cassandra file: comments, then statements. Comment lines are skipped before deciding.
     text = re.sub(rb"#[^\n]*", b"", body)
+    if not _CASSANDRA_KEYWORD.search(text) and len(head) == _SNIFF_BYTES:
+        body = read_bytes(path)              # a long comment header: look at everything
+        text = re.sub(rb"#[^\n]*", b"", body)
     if _CASSANDRA_KEYWORD.search(text):
         return ".pomdp"
     if not text.strip():
