@@ -6,7 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from experiments.vpr import ConfigError, load_config
+from experiments import tables_vpr
+from experiments.vpr import ConfigError, apply_overrides, load_config
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -29,16 +30,77 @@ def test_configs_load_and_bad_keys_are_named(tmp_path):
         load_config(REPO / "configs" / "vpr_small.yaml", ["domains.test=monsoon"])
 
 
+def test_ablation_overrides_are_applied_and_checked(tmp_path):
+    cfg = load_config(REPO / "configs" / "vpr_small.yaml")
+    var = apply_overrides(cfg, {"task.discount": 0.999, "task.horizon": 10, "obs.kind": "pdv_mean"}, "x")
+    assert (var.task.discount, var.task.horizon, var.obs.kind) == (0.999, 10, "pdv_mean")
+    assert var.task.refine == cfg.task.refine and var.classifier == cfg.classifier
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("ablations:\n  g: {task.discont: 0.9}\n")
+    with pytest.raises(ConfigError, match=r"ablations.g.task.discont: unknown key"):
+        load_config(bad)
+    bad.write_text("ablations:\n  g: {classifier.width: 9}\n")
+    with pytest.raises(ConfigError, match=r"ablations.g.classifier.width: expected section.key"):
+        load_config(bad)
+    bad.write_text("ablations:\n  g: {obs.kind: soft}\n")
+    with pytest.raises(ConfigError, match=r"obs.kind"):
+        load_config(bad)
+
+
+def _fake_summary():
+    stat = lambda d: {"n": 180, "a_only": 9, "b_only": 3, "rate_a": 0.8, "rate_b": 0.75 - d, "diff": 0.05 + d,
+                      "p_value": 0.146}
+    diff = {"n": 180, "mean_diff": -1.25, "t_lo": -1.5, "t_hi": -1.0, "boot_lo": -1.5, "boot_hi": -1.0,
+            "p_value": 1e-9}
+    methods = {m: {"success_rate": 70.0 + i, "mean_observations": 1.0 + i / 2, "mean_travel": 10.0 * i}
+               for i, m in enumerate(("single", "random", "proposed"))}
+    ws = {"methods": methods, "paired": {"proposed_vs_random": {"success": stat(0), "n_obs": diff, "travel": diff}},
+          "answer_rule": {"proposed": stat(0)}, "single_view_accuracy": {"classifier": 0.95, "planner": 0.9, "test": 0.85},
+          "classifier": {"train_s": 10.0}, "solver": {"solve_s": 3.0, "lower": 1.0, "upper": 2.0, "num_alpha": 7,
+                                                      "num_x": 10, "num_observations": 13}}
+    return {"meta": {"commit": "abc", "date": "d", "config": "c", "overrides": [], "eval_seeds": 3, "discount": 0.95,
+                     "horizon": 0, "refine": 1, "obs_kind": "top1_conf", "total_s": 60.0,
+                     "classifier": {"arch": "vgg_tiny", "width": 16, "dense": 128, "input_size": 24, "epochs": 15}},
+            "workspaces": {"WS1": ws}, "ablations": {}, "sweep": []}
+
+
+def test_tables_regenerate_from_summary(tmp_path):
+    (tmp_path / "res" / "run").mkdir(parents=True)
+    (tmp_path / "res" / "run" / "summary.json").write_text(json.dumps(_fake_summary()))
+    doc = tmp_path / "doc.md"
+    doc.write_text("intro\n<!-- tables:run:main -->\nstale\n<!-- /tables:run:main -->\n"
+                   "<!-- tables:run:paired -->\n<!-- /tables:run:paired -->\nend\n")
+    args = ["--doc", str(doc), "--results", str(tmp_path / "res")]
+    assert tables_vpr.main(args + ["--check"]) == 1                      # stale block detected
+    assert tables_vpr.main(args) == 0 and tables_vpr.main(args + ["--check"]) == 0
+    text = doc.read_text()
+    assert "stale" not in text and text.startswith("intro\n") and text.endswith("end\n")
+    # ours beside the paper's Table I row
+    assert "| proposed | 72.0 | 87.8 | 66.7 | 82.8 |" in text
+    assert "| random | 1.50 | 2.57 | 2.67 | 2.66 |" in text
+    assert "| WS1 | proposed vs random | 180 | +5.0 | 9 / 3 | 0.146 | -1.25 [-1.50, -1.00] |" in text
+    doc.write_text("<!-- tables:nope:main -->\n<!-- /tables:nope:main -->\n")
+    assert tables_vpr.main(args) == 2                                    # missing summary named
+
+
 @pytest.mark.slow
 def test_end_to_end_tiny(tmp_path):
-    sets = ["workspaces=[0]", "classifier.epochs=1", "solver.timeout=5", "eval.starts=3",
+    sets = ["workspaces=[0]", "classifier.epochs=1", "solver.timeout=5", "eval.starts=3", "eval.seeds=1",
+            "ablations={g99: {task.discount: 0.99}}",
             "eval.spacing=60", "sweep.image_cost=[5.0]", "sweep.move_cost=[15.0]", "sweep.timeout=2",
             f"cache_dir={tmp_path / 'cache'}"]
     cmd = [sys.executable, "-m", "experiments.vpr", "--config", "configs/vpr_small.yaml",
            "--out", str(tmp_path / "out")] + sum((["--set", s] for s in sets), [])
     subprocess.run(cmd, cwd=REPO, check=True, timeout=1200)
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
-    assert set(summary) == {"WS1"} and set(summary["WS1"]) == {"single", "random", "proposed"}
-    assert summary["WS1"]["single"]["mean_observations"] == 1.0
+    ws = summary["workspaces"]
+    assert set(ws) == {"WS1"} and set(ws["WS1"]["methods"]) == {"single", "random", "random_legal",
+                                                                 "random_matched", "proposed"}
+    assert ws["WS1"]["methods"]["single"]["mean_observations"] == 1.0
+    assert ws["WS1"]["methods"]["random_matched"]["mean_observations"] == \
+        ws["WS1"]["methods"]["proposed"]["mean_observations"]
+    assert set(summary["ablations"]) == {"g99"}
+    assert set(summary["ablations"]["g99"]["workspaces"]["WS1"]["paired"]) == {"ablation_vs_proposed",
+                                                                            "ablation_vs_random"}
     for f in ("table.md", "table.csv", "sweep.csv", "vpr_tradeoff.png", "vpr_beliefs.png"):
         assert (tmp_path / "out" / f).is_file(), f
