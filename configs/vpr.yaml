@@ -37,7 +37,7 @@ costs:
   image_cost: 5.0        # C_b
   move_cost: 15.0        # C_l per L/8
 solver:
-  timeout: 30.0
+  timeout: 60.0         # s; 30 s did not always converge at a load of ~14 on 2 cores (docs/vpr.md)
   precision: 0.5
 mht:
   hypotheses: 5

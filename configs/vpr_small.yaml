@@ -37,7 +37,7 @@ costs:
   image_cost: 5.0        # C_b
   move_cost: 15.0        # C_l per L/8
 solver:
-  timeout: 30.0
+  timeout: 60.0         # s; 30 s did not always converge at a load of ~14 on 2 cores (docs/vpr.md)
   precision: 0.5
 mht:
   hypotheses: 5
@@ -59,5 +59,5 @@ ablations:
   gamma_0.99: {task.discount: 0.99}
   undiscounted_cap10: {task.discount: 0.999, task.horizon: 10, solver.timeout: 90.0}
   obs_pdv_mean: {obs.kind: pdv_mean}
-  grid_fine: {task.refine: 4}
-  grid_frames: {task.refine: 28}   # 225 viewpoints: one per frame (L / 224 frames)
+  grid_fine: {task.refine: 4, solver.timeout: 90.0}
+  grid_frames: {task.refine: 28, solver.timeout: 120.0}   # 225 viewpoints: one per frame (L / 224 frames)
