@@ -52,7 +52,7 @@ sweep:
   move_cost: [2.0, 40.0]
   workspaces: [0]
   seeds: 1
-  timeout: 10.0
+  timeout: 30.0
 plot_episodes: 4
 # Planner variants re-solved on the same CNN and tests (docs/vpr.md, "Ablations"); one factor each.
 ablations:
