@@ -251,3 +251,36 @@ def test_perception_modules_import_only_earlier_stages():
             elif isinstance(node, ast.Import):
                 used |= {a.name.split(".")[2] for a in node.names if a.name.startswith("avr.aor.")}
         assert used <= set(STAGES[:i]), f"{name} imports {sorted(used - set(STAGES[:i]))}"
+
+
+# ---------------------------------------------------------------------------------------------
+# Summary rows and the generated tables
+
+def test_method_row_per_scan_energy():
+    from experiments import aor
+    m = dict(belief=np.array([0.9, 0.5]), steps=np.array([1, 3]), torque=np.array([800.0, 3000.0]),
+             correct=np.array([True, False]), e_loc_cm=np.array([1.0, 2.0]),
+             e_ori_deg=np.array([np.nan, 10.0]),
+             trace_energy=np.array([[800.0, 800.0, 800.0, 800.0], [1000.0, 2000.0, 3000.0, 3000.0]]))
+    r = aor.method_row(m)
+    assert r["torque_per_scan"] == pytest.approx(3800.0 / 4)
+    # Chosen scans: run 2's scans 2 and 3 cost 1000 each (3000 - its initial 1000).
+    assert r["torque_per_chosen_scan"] == pytest.approx(2000.0 / 2)
+    assert r["final_belief"] == pytest.approx(0.7) and r["runs"] == 2
+
+
+def test_tables_aor_rewrites_only_marked_blocks():
+    from experiments import tables_aor
+    text = ("intro\n<!-- tables_aor:aor:pooled -->\nold\n<!-- /tables_aor:aor:pooled -->\n"
+            "<!-- tables_aor:aor_small:pooled -->\nkeep\n<!-- /tables_aor:aor_small:pooled -->\nend\n")
+    new, done = tables_aor.update(text, {"aor:pooled": "NEW"})
+    assert done == ["aor:pooled"]
+    assert new == text.replace("\nold\n", "\nNEW\n")
+    row = dict(runs=4, accuracy=0.75, final_belief=0.8, steps=2.0, torque=2000.0,
+               torque_per_scan=1000.0, torque_per_chosen_scan=900.0)
+    summary = dict(all_targets={m: row for m in tables_aor.MAIN},
+                   goal=dict(per_scan_saving=0.0, accuracy_proposed=0.75, accuracy_reference=0.75,
+                             met=False))
+    table = tables_aor.pooled(summary)
+    assert "| proposed | 4 | 0.750 | 0.80 | 2.00 | 2,000 | 1,000 | 900 |" in table
+    assert "**not met**" in table
