@@ -251,10 +251,11 @@ class ModelTransform(Frozen):
 
 
 class BatchSolver(Frozen):
-    """Fixed budget of the batched point-based solver (these set shapes and loop counts)."""
-    beliefs: int = Field(default=32, ge=2)
-    iters: int = Field(default=60, ge=1)
-    expansions: int = Field(default=2, ge=0)
+    """Budget of the batched solver (avr.pomdp.batch.solve_batch); all of these are static:
+    they set shapes or loop counts and split a sweep into groups."""
+    steps: int = Field(default=32, ge=1)      # rounds of vmap(step) in one call
+    trials: int = Field(default=8, ge=1)      # SolverConfig.trials
+    depth: Optional[int] = Field(default=None, ge=1)   # SolverConfig.depth (None: from gamma)
 
 
 class Evaluation(Frozen):
@@ -530,3 +531,50 @@ class AORConfig(Frozen):
             raise ValueError(f"tune.seeds and eval.seeds share {sorted(overlap)}: lambda must be "
                              f"chosen on held-out seeds")
         return self
+
+
+# ---------------------------------------------------------------------------------------------
+# Sweep adapters of the papers' experiments (avr/sweep/aor_exp.py, avr/sweep/vpr_exp.py).
+
+class AORSweepIK(Frozen):
+    restarts: int = Field(default=4, ge=1)     # random IK starts (the first mid-range)
+    iters: int = Field(default=100, ge=1)
+    seed: int = 0
+
+
+class AORSweepExperiment(Frozen):
+    """`experiment: aor`: the robot's per-viewpoint terms of paper 2's planning model, computed
+    in the graph (avr.robot.ingraph) for each payload mass and lambda pair; base offsets
+    (static: one in-graph IK per group) move the robot base."""
+    aor_config: str = "configs/aor_small.yaml"        # the AORConfig file (grid, base, payload)
+    aor: Dict[str, Any] = Field(default_factory=dict)  # nested overrides of that file
+    payload_mass: Optional[float] = Field(default=None, ge=0)   # kg of the hand (None: model's)
+    lambda_m: Optional[float] = Field(default=None, ge=0)       # None: proposed.lambda_m
+    lambda_e: Optional[float] = Field(default=None, ge=0)       # None: proposed.lambda_e
+    base_offset_x: float = 0.0                        # m, added to robot.base (shape axis)
+    base_offset_y: float = 0.0
+    ik: AORSweepIK = AORSweepIK()
+
+
+class SyntheticPDV(Frozen):
+    """Stand-in classifier output when no observation model file is given: PDV = softmax(signal
+    onehot(route) + noise N(0, 1)) per frame (seeded), then the VPR observation model estimator."""
+    signal: float = Field(default=1.5, ge=0)
+    noise: float = Field(default=1.0, gt=0)
+    seed: int = 0
+
+
+class VPRSweepExperiment(Frozen):
+    """`experiment: vpr`: paper 1's MOMDP (avr.vpr.task) for each cost setting and discount,
+    solved and simulated in one batched call; the observation model is fixed per group."""
+    vpr_config: str = "configs/vpr_small.yaml"        # the VPRConfig file (grid, obs, costs)
+    vpr: Dict[str, Any] = Field(default_factory=dict)  # nested overrides of that file
+    obs_model: str = ""    # .npz with image_obs [G+1, C, O_img] (experiments/vpr.py's pdv_ws*.npz)
+    synthetic: SyntheticPDV = SyntheticPDV()           # used when obs_model is ""
+    image_cost: Optional[float] = Field(default=None, ge=0)     # C_b (None: the file's)
+    move_cost: Optional[float] = Field(default=None, ge=0)      # C_l
+    reward_correct: Optional[float] = Field(default=None, ge=0)  # C_r
+    penalty_wrong: Optional[float] = Field(default=None, ge=0)   # C_f
+    discount: Optional[float] = Field(default=None, gt=0, lt=1)
+    solver: BatchSolver = BatchSolver()
+    eval: Evaluation = Evaluation()

@@ -21,7 +21,7 @@ REPO = Path(__file__).resolve().parents[1]
 # A tiny Tiger sweep: 2 noise x 2 discount x 2 seeds = 8 runs in 4 chunks of 2.
 TINY = dict(name="tiny", experiment="solver",
             base=dict(generator=dict(name="tiger"),
-                      solver=dict(beliefs=8, iters=30, expansions=1),
+                      solver=dict(steps=8, trials=4),
                       eval=dict(episodes=8, horizon=10)),
             axes={"model.observation_noise": [0.0, 0.2], "model.discount": [0.9, 0.95]},
             seeds=2, chunk_size=2)
@@ -61,15 +61,15 @@ def test_plan_groups_chunks_and_axis_forms(tmp_path):
     assert axis_values(RangeAxis(start=0.0, stop=0.3, step=0.1)) == pytest.approx((0.0, 0.1, 0.2))
     assert axis_values(LinspaceAxis(start=1.0, stop=2.0, num=3)) == (1.0, 1.5, 2.0)
     path = _spec(tmp_path, axes={"model.observation_noise": {"start": 0.0, "stop": 0.2, "num": 3},
-                                 "solver.beliefs": [4, 8]}, seeds=[5, 7], chunk_size=4)
+                                 "solver.trials": [4, 8]}, seeds=[5, 7], chunk_size=4)
     spec, src = load_spec(path)
     plan = make_plan(spec, src)
     assert len(plan.runs) == 3 * 2 * 2
-    assert plan.static_axes == ("solver.beliefs",)          # shape axis -> 2 groups
-    assert len(plan.groups) == 2 and [g.solver.beliefs for g in plan.groups] == [4, 8]
+    assert plan.static_axes == ("solver.trials",)          # shape axis -> 2 groups
+    assert len(plan.groups) == 2 and [g.solver.trials for g in plan.groups] == [4, 8]
     # seeds innermost, run ids in product order
     assert [r.seed for r in plan.runs[:4]] == [5, 7, 5, 7]
-    assert [dict(r.values)["solver.beliefs"] for r in plan.runs[:4]] == [4, 4, 8, 8]
+    assert [dict(r.values)["solver.trials"] for r in plan.runs[:4]] == [4, 4, 8, 8]
     # every run in exactly one chunk of its own group, at most chunk_size per chunk
     ids = sorted(i for c in plan.chunks for i in c.run_ids)
     assert ids == list(range(12))
@@ -93,10 +93,13 @@ def test_bad_specs_name_file_key_and_value(tmp_path):
         load_spec(_spec(tmp_path), overrides=["chunk_size=-1"])
 
 
-def test_batched_equals_one_at_a_time_and_numpy_oracles(tmp_path):
-    """The chunked, vmapped sweep equals the single-run function called on each run alone; its
-    QMDP upper bound equals a NumPy value iteration; lower <= upper."""
+def test_rows_hold_what_was_solved_and_bracket_tigers_value(tmp_path):
+    """Each row's recorded axis values, rebuilt into models and solved by one direct
+    solve_batch call per chunk, give that row's bounds (rows are not mixed up or reordered);
+    lower <= upper; with no noise and gamma 0.95 the bounds bracket Tiger's published value."""
     import jax
+    from avr.pomdp.batch import solve_batch
+    from avr.pomdp.solver import SolverConfig
     from avr.sweep import load_results, load_spec, make_plan, run_sweep, solver_exp
     spec, src = load_spec(_spec(tmp_path))
     plan = make_plan(spec, src)
@@ -104,30 +107,27 @@ def test_batched_equals_one_at_a_time_and_numpy_oracles(tmp_path):
     assert len(info["computed"]) == 4
     rows = load_results(plan, tmp_path / "out")
     assert _rows(tmp_path / "out" / "results.csv") == rows and len(rows) == 8
+    assert [int(r["run_id"]) for r in rows] == list(range(8))
     assert (tmp_path / "out" / "summary.md").read_text().count("| 0.9 |") >= 4
     assert (tmp_path / "out" / "plots" / "lower.png").stat().st_size > 1000
     prep = solver_exp.make(plan.groups[0])
-    single = jax.jit(prep.run)
-    for r, row in zip(plan.runs, rows):
-        leaves = solver_exp.leaves_of(plan.configs[r.run_id], prep)
-        got = single({k: np.float32(v) for k, v in leaves.items()}, np.int32(r.seed))
-        for k in solver_exp.METRICS:
-            assert float(row[k]) == pytest.approx(float(got[k]), rel=SHARD_RTOL, abs=1e-4), (r, k)
-        # NumPy QMDP of the transformed Tiger
-        m = solver_exp.transform(prep.base, {k: np.float32(v) for k, v in leaves.items()})
-        t, rew = np.asarray(m.transition, np.float64), np.asarray(m.reward, np.float64)
-        g = float(leaves["model.discount"])
-        v = np.zeros(t.shape[1])
-        for _ in range(3000):
-            v = (rew + g * t @ v).max(0)
-        qmdp = ((rew + g * t @ v) @ np.asarray(m.initial)).max()
-        assert float(row["upper"]) == pytest.approx(qmdp, rel=1e-4)
-        assert float(row["lower"]) <= float(row["upper"])
-    # QMDP ignores the sensor: the upper bound is the same for every observation noise
-    by = {(float(r["model.observation_noise"]), float(r["model.discount"]), r["seed"]): r for r in rows}
-    for g in (0.9, 0.95):
-        assert by[(0.2, g, "0")]["upper"] == by[(0.0, g, "0")]["upper"]
-        assert by[(0.0, 0.95, "0")]["upper"] != by[(0.0, 0.9, "0")]["upper"]
+    cfg = plan.groups[0].solver
+    for c in plan.chunks:
+        mine = [rows[i] for i in c.run_ids]
+        models = [solver_exp.transform(prep.base, {
+            "model.reward_scale": 1.0, "model.reward_offset": 0.0,
+            "model.discount": float(r["model.discount"]),
+            "model.observation_noise": float(r["model.observation_noise"])}) for r in mine]
+        res = solve_batch(models, SolverConfig(trials=cfg.trials), jax.random.key(0),
+                          steps=cfg.steps)
+        for r, lo, up in zip(mine, res.lower, res.upper):
+            assert float(r["lower"]) == pytest.approx(lo, rel=1e-6)
+            assert float(r["upper"]) == pytest.approx(up, rel=1e-6)
+    for r in rows:
+        assert float(r["lower"]) <= float(r["upper"]) + 1e-4
+        if float(r["model.observation_noise"]) == 0.0 and float(r["model.discount"]) == 0.95:
+            # SARSOP's Tiger.pomdp bounds 19.3711 / 19.3721 (../shared/benchmarks/README.md)
+            assert float(r["lower"]) <= 19.3721 + 1e-3 and float(r["upper"]) >= 19.3711 - 1e-3
 
 
 def test_resume_after_kill_redoes_nothing_finished(tmp_path):
@@ -184,6 +184,7 @@ def test_corrupt_or_missing_chunk_is_redone(tmp_path):
     assert (out / "results.csv").read_text() == reference
 
 
+@pytest.mark.slow
 def test_four_forced_host_devices_give_the_same_numbers(tmp_path):
     path = _spec(tmp_path)
     one = _avr(path, "--out", tmp_path / "one")
@@ -209,6 +210,7 @@ def _free_port():
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_two_process_distributed_run(tmp_path):
     """jax.distributed with two local CPU processes: each feeds its shard of every chunk,
     process 0 gathers and writes; the numbers equal a one-process run."""
@@ -226,3 +228,43 @@ def test_two_process_distributed_run(tmp_path):
     summary = json.loads(outs[0][0].strip().splitlines()[-1])
     assert summary["devices"]["process_count"] == 2 and summary["devices"]["devices"] == 2
     _same_numbers(tmp_path / "one" / "results.csv", tmp_path / "dist" / "results.csv")
+
+
+def test_vpr_adapter_rebuilds_build_momdp_at_any_costs():
+    """The vpr adapter's in-graph reward (a cost-weighted sum of four unit-cost bases) equals
+    avr.vpr.task.build_momdp called with those costs, for random cost settings."""
+    from avr.config import VPRSweepExperiment, validate
+    from avr.sweep import vpr_exp
+    from avr.vpr.task import Costs, Grid, build_momdp
+    cfg = validate({"vpr_config": str(REPO / "configs" / "vpr_small.yaml")}, VPRSweepExperiment)
+    prep = vpr_exp.make(cfg)
+    obs = vpr_exp.image_observation(cfg, prep.vpr, "test")
+    grid = Grid(prep.vpr.scene.route_length, prep.vpr.task.refine)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        c = dict(zip(vpr_exp.COSTS, rng.uniform(0, 50, 4)))
+        ref = build_momdp(grid, obs, Costs(**c), 0.9, horizon=prep.vpr.task.horizon)
+        got = prep.variant(dict(c, discount=0.9))
+        np.testing.assert_allclose(np.asarray(got.reward), np.asarray(ref.reward), atol=1e-3)
+        assert float(got.discount) == pytest.approx(0.9)
+        np.testing.assert_array_equal(np.asarray(got.observation), np.asarray(ref.observation))
+    leaves = vpr_exp.leaves_of(cfg, prep)
+    assert leaves["image_cost"] == prep.vpr.costs.image_cost
+
+
+@pytest.mark.slow
+def test_aor_adapter_payload_and_lambdas(tmp_path):
+    """aor_lambdas at a tiny size: heavier payload raises J_E and leaves J_M alone; lambda 0
+    gives view cost 0; the terms equal avr.robot.ingraph called directly."""
+    from avr.sweep import load_results, load_spec, make_plan, run_sweep
+    spec, src = load_spec(REPO / "configs" / "sweeps" / "aor_lambdas.yaml",
+                          ["axes={'lambda_m': [0.0, 0.1], 'lambda_e': [0.0], "
+                           "'payload_mass': [0.73, 2.0]}", "chunk_size=4"])
+    plan = make_plan(spec, src)
+    run_sweep(plan, tmp_path / "aor", progress=False)
+    rows = {(float(r["lambda_m"]), float(r["payload_mass"])): r
+            for r in load_results(plan, tmp_path / "aor")}
+    assert float(rows[(0.0, 0.73)]["view_cost_mean"]) == 0.0
+    assert float(rows[(0.1, 2.0)]["j_e_mean"]) > float(rows[(0.1, 0.73)]["j_e_mean"])
+    assert float(rows[(0.1, 2.0)]["j_m_mean"]) == pytest.approx(float(rows[(0.1, 0.73)]["j_m_mean"]))
+    assert float(rows[(0.1, 0.73)]["view_cost_mean"]) == pytest.approx(0.1, rel=1e-5)

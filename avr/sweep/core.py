@@ -7,8 +7,12 @@
 A run is one point of the Cartesian product of the axes times the seeds (seed innermost). Runs
 whose configs differ only in an experiment's vmapped keys form a group; a group is cut into
 chunks of `chunk_size` runs, and each chunk is one jitted `vmap` of the experiment's single-run
-function, its batch axis (M, padded to a multiple of the device count) sharded over every device
-of the (possibly multi-process) JAX runtime with a NamedSharding on a 1-D mesh.
+function, its batch axis (M, padded to a multiple of the device count) sharded over the local
+devices with a NamedSharding on a 1-D mesh. An experiment gives either a pure single-run
+function (`prepared.run(leaves, seed)`, vmapped here) or a host-level chunk function
+(`prepared.run_chunk`, e.g. one `solve_batch` call, which shards its own variant axis). Under
+jax.distributed (several processes) the chunks of each round go one per process, and the
+metrics are all-gathered so that process 0 writes every file.
 
 Checkpointing: each chunk's rows go to out/chunks/<chunk>.csv (written to a temporary file and
 renamed), then out/manifest.json records the chunk id, its run ids and the file's SHA-256 (also
@@ -53,11 +57,15 @@ class ExperimentDef(NamedTuple):
 
 
 def experiments() -> Dict[str, ExperimentDef]:
-    from avr.config import SolverExperiment
-    from avr.sweep import solver_exp
+    from avr.config import AORSweepExperiment, SolverExperiment, VPRSweepExperiment
+    from avr.sweep import aor_exp, solver_exp, vpr_exp
     return {
         "solver": ExperimentDef(SolverExperiment, solver_exp.VMAPPED, solver_exp.METRICS,
                                 solver_exp.make, solver_exp.leaves_of),
+        "vpr": ExperimentDef(VPRSweepExperiment, vpr_exp.VMAPPED, vpr_exp.METRICS,
+                             vpr_exp.make, vpr_exp.leaves_of),
+        "aor": ExperimentDef(AORSweepExperiment, aor_exp.VMAPPED, aor_exp.METRICS,
+                             aor_exp.make, aor_exp.leaves_of),
     }
 
 
@@ -214,13 +222,13 @@ def devices_info() -> dict:
 
 
 class Batched:
-    """The experiment's single-run function, vmapped and jitted once per group, with its batch
-    axis sharded over all devices (a 1-D mesh 'runs'); padded to a multiple of the device count."""
+    """An experiment's single-run function, vmapped and jitted once per group, its batch axis
+    sharded over `devices` (a 1-D mesh 'runs'), padded to a multiple of the device count."""
 
-    def __init__(self, run_fn, leaf_names, chunk_size: int):
+    def __init__(self, run_fn, leaf_names, chunk_size: int, devices=None):
         import jax
         from jax.sharding import Mesh, NamedSharding, PartitionSpec
-        self.devices = jax.devices()
+        self.devices = list(devices if devices is not None else jax.local_devices())
         n = len(self.devices)
         self.size = int(math.ceil(chunk_size / n) * n)          # padded M
         self.leaf_names = tuple(leaf_names)
@@ -233,17 +241,43 @@ class Batched:
         return jax.make_array_from_callback(host.shape, self.sharding, lambda idx: host[idx])
 
     def __call__(self, leaves: Dict[str, np.ndarray], seeds: np.ndarray) -> Dict[str, np.ndarray]:
-        """leaves {name: [m]}, seeds [m] (m <= size) -> metrics {name: [m]} (NumPy, float64)."""
-        import jax
+        """leaves {name: [m]}, seeds [m] (m <= size) -> metrics {name: [m]} (NumPy)."""
         m = len(seeds)
-        pad = lambda a: np.concatenate([a, np.repeat(a[-1:], self.size - m, axis=0)])
-        args = ({k: self._put(pad(np.asarray(leaves[k], np.float32))) for k in self.leaf_names},
-                self._put(pad(np.asarray(seeds, np.int32))))
-        out = self.fn(*args)
-        if jax.process_count() > 1:
-            from jax.experimental import multihost_utils
-            out = multihost_utils.process_allgather(out, tiled=True)
-        return {k: np.asarray(v, np.float64)[:m] for k, v in out.items()}
+        args = ({k: self._put(_pad(np.asarray(leaves[k], np.float32), self.size))
+                 for k in self.leaf_names},
+                self._put(_pad(np.asarray(seeds, np.int32), self.size)))
+        return {k: np.asarray(v)[:m] for k, v in self.fn(*args).items()}
+
+
+def _pad(a: np.ndarray, size: int) -> np.ndarray:
+    """a [m, ...] -> [size, ...] by repeating the last row (padding runs are discarded)."""
+    return np.concatenate([a, np.repeat(a[-1:], size - len(a), axis=0)]) if size > len(a) else a
+
+
+class ChunkRunner:
+    """Runs chunks of one group on the local devices: a pure experiment (`prepared.run`) through
+    Batched, a host-level one (`prepared.run_chunk`, e.g. one solve_batch call) directly; both
+    padded to a fixed size (a multiple of the device count) so that every chunk of a group
+    reuses one compiled program."""
+
+    def __init__(self, prepared, leaf_names, chunk_size: int):
+        import jax
+        self.devices = list(jax.local_devices())
+        n = len(self.devices)
+        self.size = int(math.ceil(chunk_size / n) * n)
+        self.leaf_names = tuple(leaf_names)
+        self.prepared = prepared
+        run = getattr(prepared, "run", None)
+        self.batched = Batched(run, leaf_names, chunk_size, self.devices) if run else None
+
+    def __call__(self, leaves, seeds):
+        if self.batched is not None:
+            return self.batched(leaves, seeds)
+        m = len(seeds)
+        out = self.prepared.run_chunk({k: _pad(np.asarray(leaves[k]), self.size)
+                                       for k in self.leaf_names},
+                                      _pad(np.asarray(seeds), self.size), self.devices)
+        return {k: np.asarray(v)[:m] for k, v in out.items()}
 
 
 def _fmt(v) -> str:
@@ -347,32 +381,50 @@ def run_sweep(plan: Plan, out, *, resume: bool = False, progress: bool = True,
         bar = tqdm(total=len(plan.runs), initial=sum(len(done[c]["runs"]) for c in done),
                    desc=f"sweep {plan.spec.name or plan.experiment}", unit="run",
                    file=sys.stderr, mininterval=1.0, dynamic_ncols=True)
-    prepared, batched = {}, {}
+    runners = {}
     info = dict(computed=[], skipped=sorted(done), seconds={}, devices=devices_info())
-    for c in todo:
+    procs, me = jax.process_count(), jax.process_index()
+    names = tuple(sorted(exp.metrics))
+    # Multi-process: round r's chunks go one per process (process p takes todo[r P + p]) and run
+    # on that process's local devices; the metrics are then all-gathered and process 0 writes.
+    for start in range(0, len(todo), procs):
+        group = todo[start:start + procs]
         t0 = time.perf_counter()
-        if c.group not in prepared:
-            prepared[c.group] = exp.make(plan.groups[c.group], plan.source)
-            batched[c.group] = Batched(prepared[c.group].run, exp.vmapped, plan.spec.chunk_size)
-        leaves = [exp.leaves_of(plan.configs[r], prepared[c.group]) for r in c.run_ids]
-        stacked = {k: np.array([lv[k] for lv in leaves], np.float64) for k in exp.vmapped}
-        seeds = np.array([plan.runs[r].seed for r in c.run_ids])
-        metrics = batched[c.group](stacked, seeds)
+        mine = group[me] if me < len(group) else None
+        local = np.zeros((plan.spec.chunk_size, len(names)), np.float32)
+        if mine is not None:
+            if mine.group not in runners:
+                runners[mine.group] = ChunkRunner(exp.make(plan.groups[mine.group], plan.source),
+                                                  exp.vmapped, plan.spec.chunk_size)
+            prep = runners[mine.group].prepared
+            leaves = [exp.leaves_of(plan.configs[r], prep) for r in mine.run_ids]
+            stacked = {k: np.array([lv[k] for lv in leaves], np.float64) for k in exp.vmapped}
+            seeds = np.array([plan.runs[r].seed for r in mine.run_ids])
+            metrics = runners[mine.group](stacked, seeds)
+            local[:len(mine.run_ids)] = np.stack([np.asarray(metrics[k], np.float32)
+                                                  for k in names], axis=1)
+        if procs > 1:
+            from jax.experimental import multihost_utils
+            gathered = np.asarray(multihost_utils.process_allgather(local))   # [P, chunk, K]
+        else:
+            gathered = local[None]
         dt = time.perf_counter() - t0
-        if writer:
-            data = chunk_rows(plan, c, metrics).encode()
-            _atomic_write(out / "chunks" / f"{c.chunk_id}.csv", data)
-            entries[c.chunk_id] = dict(runs=list(c.run_ids), sha256=_sha(data),
-                                       seconds=round(dt, 3))
-            manifest["chunks"] = entries
-            _atomic_write(out / "manifest.json", json.dumps(manifest, indent=1).encode())
-        info["computed"].append(c.chunk_id)
+        for p, c in enumerate(group):
+            rows = {k: gathered[p, :len(c.run_ids), i] for i, k in enumerate(names)}
+            if writer:
+                data = chunk_rows(plan, c, rows).encode()
+                _atomic_write(out / "chunks" / f"{c.chunk_id}.csv", data)
+                entries[c.chunk_id] = dict(runs=list(c.run_ids), sha256=_sha(data),
+                                           seconds=round(dt, 3), process=p)
+                manifest["chunks"] = entries
+                _atomic_write(out / "manifest.json", json.dumps(manifest, indent=1).encode())
+            info["computed"].append(c.chunk_id)
+            info["seconds"][c.chunk_id] = dt
+            if bar is not None:
+                bar.update(len(c.run_ids))
+                bar.set_postfix(chunk=c.chunk_id)
         if _CHUNK_DELAY:                    # tests: widen the window for a kill between chunks
             time.sleep(_CHUNK_DELAY)
-        info["seconds"][c.chunk_id] = dt
-        if bar is not None:
-            bar.update(len(c.run_ids))
-            bar.set_postfix(chunk=c.chunk_id)
     if bar is not None:
         bar.close()
     if writer and report:

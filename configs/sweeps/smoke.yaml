@@ -1,15 +1,15 @@
-# Smoke sweep: Tiger under observation noise x discount x seeds, and a shape axis (belief-set
-# size) that splits the sweep into two groups, each one compiled batched call per chunk.
+# Smoke sweep: Tiger under observation noise x discount x seeds, and a shape axis (trials per
+# solver round) that splits the sweep into two groups; each chunk is one solve_batch call.
 # 4 x 2 x 2 x 3 seeds = 48 runs in 6 chunks.  avr sweep configs/sweeps/smoke.yaml --out DIR
 name: smoke
 experiment: solver
 base:
   generator: {name: tiger}
-  solver: {beliefs: 16, iters: 120, expansions: 1}
+  solver: {steps: 24, trials: 8}
   eval: {episodes: 32, horizon: 30}
 axes:
   model.observation_noise: [0.0, 0.1, 0.2, 0.3]
   model.discount: [0.9, 0.95]
-  solver.beliefs: [8, 16]
+  solver.trials: [4, 8]
 seeds: 3
 chunk_size: 8
