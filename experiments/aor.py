@@ -994,19 +994,24 @@ def write_pareto(out: Path, pareto: list) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(6, 4.2))
+    # "proposed" is one of the lambda-scale points (the chosen one): drawn once, labelled so.
+    chosen = {p["lambda_scale"] for p in pareto if p["name"] == "proposed"}
     for kind, label, marker in (("proposed", "proposed (λ scale)", "o"),
                                 ("nvp_lambda0", "NVP λ=0 + scan cost c", "s"),
                                 ("nvp", "NVP (Atanasov)", "^")):
-        pts = sorted([p for p in pareto if p["kind"] == kind], key=lambda p: p["torque"])
+        pts = sorted([p for p in pareto if p["kind"] == kind and p["name"] != "proposed"],
+                     key=lambda p: p["torque"])
         if not pts:
             continue
         ax.plot([p["torque"] for p in pts], [p["final_belief"] for p in pts], marker=marker,
                 linestyle="-" if len(pts) > 1 else "none", label=label)
         for p in pts:
-            tag = {"proposed": f"×{p['lambda_scale']:g}", "nvp_lambda0": f"c={p['scan_cost']:.2g}",
+            tag = {"proposed": f"λ×{p['lambda_scale']:g}", "nvp_lambda0": f"c={p['scan_cost']:.2g}",
                    "nvp": "NVP"}[kind]
-            if p["name"] in ("proposed", "nvp_matched"):
-                tag = p["name"]
+            if kind == "proposed" and p["lambda_scale"] in chosen:
+                tag += " (chosen)"
+            if p["name"] == "nvp_matched":
+                tag = f"matched c={p['scan_cost']:.2g}"
             ax.annotate(tag, (p["torque"], p["final_belief"]), fontsize=7,
                         xytext=(3, 3), textcoords="offset points")
     ax.set_xlabel("energy: mean Σ ||g(q)||² per run [N²m²]")
@@ -1015,6 +1020,11 @@ def write_pareto(out: Path, pareto: list) -> None:
     fig.tight_layout()
     fig.savefig(out / "pareto.png", dpi=110)
     plt.close(fig)
+
+
+def replot(out: Path) -> None:
+    """Redraw pareto.png (and pareto.csv) of a finished run from its summary.json."""
+    write_pareto(out, json.loads((out / "summary.json").read_text())["pareto"])
 
 
 def main(argv=None) -> int:
