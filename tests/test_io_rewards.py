@@ -9,6 +9,7 @@ import itertools
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
 
 from avr.pomdp.io import load_model, read_pomdp, save_model
 from avr.pomdp.model import dense_transition, to_flat
@@ -237,3 +238,26 @@ def test_later_single_entry_r_overrides_earlier(tmp_path):
     want = expected_reward(stmts)
     assert want[0, 1] == pytest.approx(-4.0)
     np.testing.assert_allclose(np.asarray(model.reward, np.float64), want, atol=REWARD_TOL)
+
+
+# ---------------------------------------------------------------------------------------------
+# Random statement lists (hypothesis): any mix of forms, wildcards and overrides
+
+_index = {n: st.one_of(st.none(), st.integers(0, n - 1)) for n in (A, S, O)}
+_value = st.integers(-400, 400).map(lambda v: v / 8)          # exact in binary and in text
+_single = st.tuples(st.just("single"), _index[A], _index[S], _index[S], _index[O], _value)
+_row = st.tuples(st.just("row"), _index[A], _index[S], _index[S],
+                 st.lists(_value, min_size=O, max_size=O).map(np.array))
+_matrix = st.tuples(st.just("matrix"), _index[A], _index[S],
+                    st.lists(_value, min_size=S * O, max_size=S * O)
+                    .map(lambda v: np.array(v).reshape(S, O)))
+
+
+@settings(max_examples=60, derandomize=True, deadline=None, database=None,
+          suppress_health_check=list(HealthCheck))
+@given(stmts=st.lists(st.one_of(_single, _single, _row, _matrix), min_size=1, max_size=8))
+def test_random_reward_statement_lists_match_dense_reference(tmp_path_factory, stmts):
+    path = write_model(tmp_path_factory.mktemp("r"), stmts)
+    model = read_pomdp(path)
+    np.testing.assert_allclose(np.asarray(model.reward, np.float64), expected_reward(stmts),
+                               rtol=1e-6, atol=REWARD_TOL)
