@@ -72,6 +72,7 @@ class SolverConfig:
     # A backup is stored only if it moves the bound at its point by more than this times the
     # value scale (R_max - R_min) / (1 - discount) (a few f32 ulps of the largest values).
     improve_rtol: float = 1e-8
+    tol_horizon: float = 100.0
     # Initial capacities (grown by doubling) and the fill ratio that triggers pruning / growth.
     # Buffers start as large as buffer_bytes allow (up to max_*): a round costs what is stored,
     # not what is allocated, while growing a buffer recompiles the round.
@@ -824,9 +825,12 @@ def capacities(config: SolverConfig, prepared: Prepared):
     a_n, x_n, y_n = prepared.reward.shape[-3:]
     per_round = config.trials * trial_depth(config, float(np.max(np.asarray(prepared.discount))), y_n)
     budget = lambda per_row, most: min(most, 1 << max(int(config.buffer_bytes // per_row).bit_length() - 1, 0))
-    n_cap = _pow2(max(min(config.init_vectors, budget(1, config.max_vectors)),
+    # (the init_* floors give way to the byte budget only for very long beliefs, Y > 2048)
+    n_cap = _pow2(max(min(config.init_vectors, budget(1, config.max_vectors),
+                          max(budget(32 * y_n, config.max_vectors), 256)),
                       budget(8 * y_n, config.max_vectors), a_n * x_n + 2 * per_round))
-    u_cap = _pow2(max(min(config.init_points, budget(1, config.max_points)),
+    u_cap = _pow2(max(min(config.init_points, budget(1, config.max_points),
+                          max(budget(48 * y_n, config.max_points), 256)),
                       budget(12 * y_n, config.max_points), 2 * per_round))
     return n_cap, u_cap
 
@@ -835,9 +839,13 @@ def _pow2(n: int) -> int:
     return 1 << max(int(n) - 1, 1).bit_length()
 
 
-def _value_scale(prepared: Prepared) -> Array:
+def _improve_tol(config: SolverConfig, prepared: Prepared) -> Array:
+    """improve_rtol times (R_max - R_min) * min(1 / (1 - discount), tol_horizon): at discount
+    0.999 the full scale 1000 (R_max - R_min) made every backup along a long path look like no
+    improvement, and the lower bound stalled."""
     r = prepared.reward
-    return (jnp.max(r) - jnp.min(r) + 1e-6) / (1.0 - prepared.discount)
+    horizon = jnp.minimum(1.0 / (1.0 - prepared.discount), config.tol_horizon)
+    return (config.improve_rtol * (jnp.max(r) - jnp.min(r) + 1e-6) * horizon).astype(jnp.float32)
 
 
 def init(prepared: Prepared, config: SolverConfig = SolverConfig(), *, blind=None, corner=None,
@@ -871,7 +879,7 @@ def init(prepared: Prepared, config: SolverConfig = SolverConfig(), *, blind=Non
                        start_action=jnp.asarray(starts.action, jnp.int32),
                        root_reward=jnp.asarray(starts.root_reward, jnp.float32),
                        target_gap=jnp.asarray(precision, jnp.float32),
-                       improve_tol=(config.improve_rtol * _value_scale(prepared)).astype(jnp.float32))
+                       improve_tol=_improve_tol(config, prepared))
 
 
 def with_contents(state: SolverState, vectors, points, capacity) -> SolverState:
@@ -915,7 +923,9 @@ def with_contents(state: SolverState, vectors, points, capacity) -> SolverState:
         lower_action=j(rows(la, n_cap, np.int32)), lower_owner=j(rows(lo, n_cap, np.int32)),
         num_lower=j(np.int32(len(lo))), lower_index=j(lidx), lower_count=j(lcnt),
         upper_beliefs=j(pb_full), upper_values=j(rows(pv, m_cap, np.float32)), upper_corner=j(pc),
-        upper_inverse=_inv_part(j(pb_full)), upper_infinite=_inf_part(j(pb_full)),
+        upper_inverse=j(np.where(pb_full > 0, 1.0 / np.where(pb_full > 0, pb_full, 1.0),
+                                 0.0).astype(np.float32)),
+        upper_infinite=j(np.where(pb_full > 0, 0.0, np.inf).astype(np.float32)),
         upper_owner=j(rows(po, m_cap, np.int32)), num_upper=j(np.int32(len(po))),
         upper_index=j(pidx), upper_count=j(pcnt), overflow=j(False))
 
@@ -1402,16 +1412,28 @@ def _solve(model, config: SolverConfig, key, timeout, precision, progress) -> So
     start = time.perf_counter()
     deadline = start + timeout
     momdp, red = reduce_model(model, config)
+    if time.perf_counter() >= deadline:
+        return _trivial_result(model, start)
     pm = prepare(momdp)
     a_n, x_n, y_n, k_n, o_n, j_n = pm.shape
     config = _resolve(config, float(np.asarray(pm.discount)), y_n)
+    if time.perf_counter() >= deadline:
+        return _trivial_result(model, start)
     blind, corner = setup_bounds(pm, start + config.setup_share * timeout)
     starts = _root_starts(pm, red)
     capacity = capacities(config, pm)
+    if time.perf_counter() >= deadline:
+        return _trivial_result(model, start)
     st = _host_init(pm, config, np.asarray(blind), np.asarray(corner), starts, capacity, precision)
     per_round = config.trials * config.depth
     history = []
-    lower, upper = (float(v) for v in _bounds_jit(pm, st, config=config))
+    # The bounds at b0 need one more compilation: past the deadline, the trivial bounds.
+    first = _before(deadline, lambda: jax.device_get(_bounds_jit(pm, st, config=config)))
+    if first is None:
+        r = np.asarray(pm.reward)
+        gamma = float(np.asarray(pm.discount))
+        first = (float(np.min(r)) / (1 - gamma), float(np.max(r)) / (1 - gamma))
+    lower, upper = (float(v) for v in first)
     pruned_at = pruned_pts = config.prune_min
     round_times, compile_times, compiled = [], [], {}
     while True:
@@ -1440,10 +1462,13 @@ def _solve(model, config: SolverConfig, key, timeout, precision, progress) -> So
         key, sub = jax.random.split(key)
         if shapes not in compiled:     # compiled ahead of time, so that its time is known apart
             t_compile = time.perf_counter()
-            exe = _before(deadline, lambda: _step_jit.lower(pm, st, sub, config=config).compile())
-            if exe is None:            # compiling would overrun the timeout: stop here
-                break
-            compiled[shapes] = exe
+            sig = _signature(pm, st, sub, config)
+            if sig not in _COMPILED:
+                exe = _before(deadline, lambda: _step_jit.lower(pm, st, sub, config=config).compile())
+                if exe is None:        # compiling would overrun the timeout: stop here
+                    break
+                _COMPILED[sig] = exe
+            compiled[shapes] = _COMPILED[sig]
             compile_times.append(time.perf_counter() - t_compile)
         t_round = time.perf_counter()
         if not round_times:   # the first round's cost is unknown: run it on a copy, with a deadline
@@ -1470,6 +1495,26 @@ def _solve(model, config: SolverConfig, key, timeout, precision, progress) -> So
                        history=history)
 
 
+def _trivial_result(model, start: float) -> SolveResult:
+    """What holds without any computation (the setup overran the timeout): the constant vector
+    R_min / (1 - discount) below and R_max / (1 - discount) above."""
+    r = np.asarray(model.reward)
+    gamma = float(np.asarray(model.discount))
+    lower, upper = float(np.min(r)) / (1 - gamma), float(np.max(r)) / (1 - gamma)
+    y_n = r.shape[-1]
+    alphas = AlphaVectors(values=np.full((1, y_n), lower, np.float32), action=np.zeros(1, np.int32),
+                          x=np.zeros(1, np.int32))
+    if isinstance(model, MOMDP):   # one constant vector per observed value
+        x_n = r.shape[1]
+        alphas = AlphaVectors(values=np.full((x_n, y_n), lower, np.float32),
+                              action=np.zeros(x_n, np.int32), x=np.arange(x_n, dtype=np.int32))
+    now = time.perf_counter() - start
+    rec = dict(time_s=now, lower=lower, upper=upper, num_alpha=alphas.num_vectors, num_points=0,
+               capacity=(0, 0))
+    return SolveResult(alphas=alphas, lower=lower, upper=upper, time_s=now,
+                       num_alpha=alphas.num_vectors, history=[rec])
+
+
 def _host_init(pm: Prepared, config: SolverConfig, blind: np.ndarray, corner: np.ndarray,
                starts: Starts, capacity, precision: float) -> SolverState:
     """`init` on the host (NumPy, nothing to compile): the same vectors and layout."""
@@ -1483,8 +1528,6 @@ def _host_init(pm: Prepared, config: SolverConfig, blind: np.ndarray, corner: np
     vec = (np.asarray(vals, np.float32), np.asarray(pm.initial_y)[owners].astype(np.float32),
            np.asarray(acts, np.int32), owners)
     pts = (np.zeros((0, y_n), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int32))
-    scale = float((np.max(np.asarray(pm.reward)) - np.min(np.asarray(pm.reward)) + 1e-6)
-                  / (1.0 - float(np.asarray(pm.discount))))
     j = jnp.asarray
     template = SolverState(
         **{f.name: None for f in dataclasses.fields(SolverState)}).replace(
@@ -1493,8 +1536,19 @@ def _host_init(pm: Prepared, config: SolverConfig, blind: np.ndarray, corner: np
         start_weight=j(np.asarray(starts.weight, np.float32)),
         start_action=j(np.asarray(starts.action, np.int32)),
         root_reward=j(np.asarray(starts.root_reward, np.float32)),
-        target_gap=j(np.float32(precision)), improve_tol=j(np.float32(config.improve_rtol * scale)))
+        target_gap=j(np.float32(precision)), improve_tol=_improve_tol(config, pm))
     return with_contents(template, vec, pts, capacity)
+
+
+# Rounds compiled ahead of time, by (config, structure and shapes of the arguments): a second
+# solve of a same-shape model with the same config compiles nothing.
+_COMPILED: dict = {}
+
+
+def _signature(*args):
+    leaves, treedef = jax.tree_util.tree_flatten(args[:-1])
+    return (args[-1], treedef, tuple((np.shape(l), str(getattr(l, "dtype", type(l))))
+                                     for l in leaves))
 
 
 def _ensure_room(pm: Prepared, st: SolverState, config: SolverConfig, per_round: int,
@@ -1565,19 +1619,20 @@ def _with_root_vector(alphas: AlphaVectors, flat: POMDP, succ, r0) -> AlphaVecto
     obs = np.asarray(flat.observation, np.float64)
     a_n, s_n, _ = p.shape
     o_n = obs.shape[-1]
-    floor = float(np.min(flat.reward)) / (1.0 - flat.discount)
+    gamma = float(np.asarray(flat.discount))
+    floor = float(np.min(np.asarray(flat.reward))) / (1.0 - gamma)
     best = {}
     for (a, o, pr, t) in succ:
         q = vals @ t
         best.setdefault(a, []).append((o, pr, int(np.argmax(q)), float(q.max())))
-    q_low = np.array([r0[a] + flat.discount * sum(pr * v for _, pr, _, v in best.get(a, []))
+    q_low = np.array([r0[a] + gamma * sum(pr * v for _, pr, _, v in best.get(a, []))
                       for a in range(a_n)])
     a = int(np.argmax(q_low))
     table = np.full((o_n, s_n), floor)                                     # alpha_{a,o} [O, S]
     for o, _, i, _ in best[a]:
         table[o] = vals[i]
     nxt = np.einsum("sko,sko->sk", obs[a][ns[a]], table.T[ns[a]])           # [S, K]
-    root_vec = np.asarray(flat.reward, np.float64)[a] + flat.discount * np.sum(p[a] * nxt, -1)
+    root_vec = np.asarray(flat.reward, np.float64)[a] + gamma * np.sum(p[a] * nxt, -1)
     return AlphaVectors(values=np.concatenate([alphas.values, root_vec[None].astype(np.float32)]),
                         action=np.concatenate([alphas.action, [a]]).astype(np.int32),
                         x=np.concatenate([alphas.x, [0]]).astype(np.int32))
