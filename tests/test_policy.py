@@ -198,3 +198,28 @@ def test_check_alphas_rejects_wrong_length_and_owner():
                          action=np.zeros(2, np.int32), x=np.array([0, 7], np.int32))
     with pytest.raises(PolicyError, match="vector 1 has obsValue 7"):
         check_alphas(model, bad_x, "p.policy")
+
+
+def test_padding_rows_are_never_chosen():
+    # Padding rows (x = -1) made huge so that they would win any comparison they entered.
+    from avr.pomdp.model import pad_alphas
+    rng = np.random.default_rng(6)
+    model = random_momdp(rng)
+    alphas = random_alphas(rng, model)
+    padded = pad_alphas(alphas, 12)
+    padded = padded.replace(values=np.where(np.asarray(padded.x)[:, None] < 0, 1e4,
+                                            np.asarray(padded.values)).astype(np.float32),
+                            action=np.where(np.asarray(padded.x) < 0, 2, padded.action).astype(np.int32))
+    beliefs, xs = random_beliefs(rng, model, b=8)
+    xs, beliefs = jnp.asarray(xs), jnp.asarray(beliefs)
+    for arg in (padded, prepare_policy(model, padded), prepare_policy(model, padded, grouped=True)):
+        np.testing.assert_array_equal(np.asarray(best_action_batch(arg, xs, beliefs)),
+                                      np.asarray(best_action_batch(alphas, xs, beliefs)))
+        np.testing.assert_allclose(np.asarray(value_batch(arg, xs, beliefs)),
+                                   np.asarray(value_batch(alphas, xs, beliefs)), rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(lookahead_values_batch(model, arg, xs, beliefs)),
+                                   np.asarray(lookahead_values_batch(model, alphas, xs, beliefs)),
+                                   rtol=1e-5, atol=1e-4)
+    assert uncovered_x(model, padded) == uncovered_x(model, alphas)
+    with pytest.raises(PolicyError, match="vector 7 has obsValue -1"):
+        check_alphas(model, padded)                   # a .policy file may not hold padding

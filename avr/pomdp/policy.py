@@ -19,6 +19,9 @@ alphas)`, which adds the model's distinct x' successors of each (a, x) (C of the
 costs A * C * O * N * Y, not A * X * O * N * Y) and, where it pays, groups the vectors by owner
 x so that a lookup touches only the M vectors of one x. Simulations use the `Policy` form.
 
+Padding rows (x = -1, `avr.pomdp.model.pad_alphas`, so that policies of stacked variants have one
+N) are owned by no x and never chosen; `prepare_policy` drops them, `check_alphas` refuses them.
+
 Conventions for gaps: where x owns no vector, `value` is -inf and `best_action` is action 0;
 in lookahead such an (x', o) branch contributes 0. `uncovered_x` lists the reachable x values a
 policy has no vector for, so callers can warn before simulating.
