@@ -131,12 +131,12 @@ def _generated_seeds(workdir: Path):
     return out
 
 
-def seed_files(workdir: Path, shared: Path = SHARED):
+def seed_files(workdir: Path, shared: Path = SHARED, max_bytes: int = MAX_SEED_BYTES):
     """Seeds: generated ones, plus the small benchmark files when the shared folder exists."""
     seeds = _generated_seeds(workdir)
     if shared.is_dir():
         for path in sorted(shared.iterdir()):
-            if path.suffix in (".pomdp", ".pomdpx") and path.stat().st_size <= MAX_SEED_BYTES:
+            if path.suffix in (".pomdp", ".pomdpx") and path.stat().st_size <= max_bytes:
                 seeds.append(Seed(path.name, path.read_bytes(), "model"))
     return seeds
 
@@ -351,14 +351,15 @@ def case_strategy(num_seeds: int):
 # ---------------------------------------------------------------------------------------------
 # The benchmark
 
-def fuzz(cases: int, seed: int, solves: int, shared: Path = SHARED):
+def fuzz(cases: int, seed: int, solves: int, shared: Path = SHARED,
+         max_bytes: int = MAX_SEED_BYTES):
     """Run `cases` hypothesis-drawn cases (and `solves` solve cases); returns the summary dict."""
     from hypothesis import HealthCheck, given, settings
     from hypothesis import seed as hyp_seed
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
     with tempfile.TemporaryDirectory() as tmp:
         workdir = Path(tmp)
-        seeds = seed_files(workdir, shared)
+        seeds = seed_files(workdir, shared, max_bytes)
         counts = {"cases": 0, "exit_0": 0, "exit_2": 0, "failures": 0}
         by_seed, by_mutation, failures = {}, {}, []
         started = time.monotonic()
@@ -411,8 +412,10 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--solves", type=int, default=6)
     parser.add_argument("--out", default="docs/bench/fuzz_io.json")
+    parser.add_argument("--max-seed-bytes", type=int, default=MAX_SEED_BYTES,
+                        help="largest ../shared/benchmarks file used as a seed")
     args = parser.parse_args(argv)
-    result = fuzz(args.cases, args.seed, args.solves)
+    result = fuzz(args.cases, args.seed, args.solves, max_bytes=args.max_seed_bytes)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
     summary = {k: result[k] for k in ("cases", "exit_0", "exit_2", "failures", "solves",
