@@ -1,72 +1,115 @@
-"""Batched PBVI (avr.pomdp.batch) against closed forms, SARSOP's Tiger value and a NumPy loop."""
+"""solve_batch (avr.pomdp.batch): vmap(step) over stacked variants inside one jitted loop.
+
+References: exact value iteration with incremental pruning (`test_solver.exact_vi`, LP-pruned
+alpha vectors, |V* - V_H| <= gamma^H max|R| / (1 - gamma)) on every variant; the unsharded run
+for the sharded one."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import jax
 import numpy as np
 import pytest
 
-from avr.pomdp import batch
-from avr.pomdp.io import load_model
-from avr.pomdp.model import ModelError
+from avr.pomdp.batch import solve_batch
+from avr.pomdp.model import ModelError, make_momdp, make_pomdp
+from avr.pomdp.solver import SolverConfig
+from test_solver import exact_vi, momdp_as_pomdp, random_momdp, random_pomdp, vi_error
 
-TIGER = "avr/data/Tiger.pomdp"
-GAMMA = 0.95
-
-
-def test_tiger_variant_equals_the_shipped_file():
-    ref = batch.make_dense(load_model(TIGER))
-    var = batch.tiger_variant()
-    for name in ("transition", "observation", "reward", "initial"):
-        np.testing.assert_allclose(getattr(var, name), getattr(ref, name), atol=1e-7, err_msg=name)
-    assert float(var.discount) == pytest.approx(float(ref.discount))
+REPO = Path(__file__).resolve().parents[1]
+# Small capacities and few trials keep the compiled program small (the test runs on 2 cores).
+CFG = SolverConfig(trials=4, depth=16)
+CAP = (256, 512)
 
 
-def test_backup_matches_numpy_loop():
-    m = batch.tiger_variant(accuracy=0.7)
-    rng = np.random.default_rng(0)
-    alphas = rng.normal(size=(5, 2)).astype(np.float32) * 10
-    beliefs = rng.dirichlet(np.ones(2), size=4).astype(np.float32)
-    T, O, R = (np.asarray(m.transition, np.float64), np.asarray(m.observation, np.float64),
-               np.asarray(m.reward, np.float64))
-    want = np.zeros_like(beliefs, dtype=np.float64)
-    for bi, b in enumerate(beliefs):
-        best_q, best_v = None, -np.inf
-        for a in range(3):
-            q = R[a].copy()
-            for o in range(2):
-                cands = [GAMMA * T[a] @ (O[a, :, o] * al) for al in alphas]
-                q += max(cands, key=lambda g: b @ g)
-            if b @ q > best_v:
-                best_v, best_q = b @ q, q
-        want[bi] = best_q
-    got = batch.backup(m, jax.numpy.asarray(alphas), jax.numpy.asarray(beliefs))
-    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-4)
+def pomdp_variants():
+    """One random structure; variants differ in rewards (sign and offset), observation
+    accuracy and discount."""
+    base = random_pomdp(7, s=3, a=2, o=2, discount=0.7, sparsity=0.0)
+    t = np.zeros((2, 3, 3))
+    for a in range(2):
+        for s in range(3):
+            np.add.at(t[a, s], np.asarray(base.next_state)[a, s], np.asarray(base.next_prob)[a, s])
+    out = []
+    for scale, offset, sharp, gamma in [(1.0, 0.0, 1.0, 0.7), (-1.0, 3.0, 2.0, 0.6),
+                                        (2.0, -10.0, 0.5, 0.75)]:
+        z = np.asarray(base.observation, np.float64) ** sharp
+        z /= z.sum(-1, keepdims=True)
+        r = scale * np.asarray(base.reward, np.float64) + offset
+        out.append(make_pomdp(t, z, r, gamma, np.asarray(base.initial_belief)))
+    return out
 
 
-def test_batch_equals_one_by_one_and_closed_forms():
-    accs = [0.5, 0.85, 1.0, 0.7]
-    models = batch.stack_models([batch.tiger_variant(accuracy=a) for a in accs])
-    key = jax.random.key(3)
-    values, alphas = batch.solve_batch(models, key, num_beliefs=48, iters=300)
-    assert values.shape == (4,) and alphas.shape == (4, 48, 2)
-    keys = jax.random.split(key, 4)
-    for i, a in enumerate(accs):
-        v1, _ = batch.solve_one(batch.tiger_variant(accuracy=a), keys[i], num_beliefs=48, iters=300)
-        assert float(values[i]) == pytest.approx(float(v1), abs=1e-4)
-    # accuracy 0.5: listening tells nothing; always listening (-1 per step) beats opening (-45).
-    assert float(values[0]) == pytest.approx(-1.0 / (1 - GAMMA), abs=1e-2)
-    # accuracy 1: listen once, open the right door, reset: V = (-1 + 10 g) / (1 - g^2).
-    assert float(values[2]) == pytest.approx((-1 + 10 * GAMMA) / (1 - GAMMA ** 2), abs=1e-2)
-    # the standard Tiger: SARSOP's converged value 19.3711 (../shared/benchmarks/README.md);
-    # a lower bound, so at most SARSOP's upper bound 19.3721.
-    assert 19.30 <= float(values[1]) <= 19.3721 + 1e-3
-    # more accurate sensors are worth more
-    assert float(values[0]) < float(values[3]) < float(values[1]) < float(values[2])
+def test_batched_bounds_bracket_exact_value_iteration():
+    models = pomdp_variants()
+    res = solve_batch(models, CFG, jax.random.key(0), steps=40, capacity=CAP)
+    assert len(res.alphas) == 3
+    for m, lo, up, al in zip(models, res.lower, res.upper, res.alphas):
+        h = 40
+        exact = float(np.max(exact_vi(m, h) @ np.asarray(m.initial_belief)))
+        err = vi_error(m, h) + 1e-4
+        assert lo <= exact + err and up >= exact - err, (lo, exact, up)
+        assert up - lo < 0.05 * max(1.0, abs(exact))          # and they have converged
+        # the exported vectors carry actions and are the lower bound at b0
+        assert al.values.shape[1] == m.num_states and al.action.shape == (al.num_vectors,)
+        assert np.isclose((np.asarray(al.values) @ np.asarray(m.initial_belief)).max(), lo,
+                          atol=1e-3 * max(1.0, abs(lo)))
 
 
-def test_stack_models_names_the_mismatch():
-    small = batch.tiger_variant()
-    other = batch.DenseModel(transition=np.ones((2, 3, 3)) / 3, observation=np.ones((2, 3, 2)) / 2,
-                             reward=np.zeros((2, 3)), initial=np.ones(3) / 3, discount=0.9)
-    with pytest.raises(ModelError, match="variant 1"):
-        batch.stack_models([small, other])
-    with pytest.raises(ModelError, match="accuracy"):
-        batch.tiger_variant(accuracy=1.5)
+def test_batched_momdp_variants_bracket_exact_value():
+    """MOMDP variants (rewards and discount differ) against exact VI of the flat equivalent."""
+    base = random_momdp(5)
+    models = [base.replace(reward=np.asarray(base.reward) * s + o, discount=g)
+              for s, o, g in [(1.0, 0.0, 0.7), (0.5, -2.0, 0.65)]]
+    models = [make_momdp(m.next_x, m.next_y, m.next_prob, m.observation, m.reward, m.initial_x,
+                         m.initial_y, float(np.asarray(m.discount))) for m in models]
+    res = solve_batch(models, CFG, jax.random.key(1), steps=40, capacity=CAP)
+    for m, lo, up, al in zip(models, res.lower, res.upper, res.alphas):
+        flat = momdp_as_pomdp(m)
+        h = 40
+        exact = float(np.max(exact_vi(flat, h) @ np.asarray(flat.initial_belief)))
+        err = vi_error(flat, h) + 1e-4
+        assert lo <= exact + err and up >= exact - err, (lo, exact, up)
+        assert up - lo < 0.05 * max(1.0, abs(exact))
+        assert set(np.asarray(al.x).tolist()) <= {0, 1}
+
+
+def test_rejects_variants_of_different_structure():
+    a = random_pomdp(1)
+    b = random_pomdp(2, s=4)
+    with pytest.raises(ModelError, match="differ"):
+        solve_batch([a, b], CFG, steps=1, capacity=CAP)
+
+
+SHARD_SCRIPT = """
+import json, sys, jax
+jax.config.update("jax_compilation_cache_dir", sys.argv[1])
+sys.path.insert(0, sys.argv[2])
+from test_batch import pomdp_variants, CFG, CAP
+from avr.pomdp.batch import solve_batch
+assert len(jax.devices()) == 4
+models = pomdp_variants() + pomdp_variants()[:1]
+out = {}
+for shard in (False, True):
+    r = solve_batch(models, CFG, jax.random.key(0), steps=8, capacity=CAP, shard=shard)
+    out[str(shard)] = [r.lower.tolist(), r.upper.tolist(), [a.num_vectors for a in r.alphas]]
+print(json.dumps(out))
+"""
+
+
+def test_sharded_over_four_host_devices_equals_unsharded():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
+               JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-c", SHARD_SCRIPT, str(REPO / ".cache" / "jax"),
+                           str(REPO / "tests")], capture_output=True, text=True, env=env,
+                          cwd=REPO, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    plain, sharded = out["False"], out["True"]
+    np.testing.assert_allclose(sharded[0], plain[0], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(sharded[1], plain[1], rtol=1e-5, atol=1e-5)
+    assert sharded[2] == plain[2]

@@ -1,166 +1,211 @@
-"""Batched point-based value iteration: many problem variants of one shape in one jitted call.
+"""Many same-shape variants solved at once: the solver's `step` under an in-graph driver.
 
-`solve` (avr.pomdp.solver) is anytime and adaptive, with a host loop between jitted rounds, so
-it solves one model at a time. Sweeps (a grid of costs, sensor accuracies, seeds) instead want
-many variants of the *same shape* solved at once. This module is a fixed-budget PBVI (Pineau,
-Gordon, Thrun 2003) over dense flat models, written as one pure function of (model, key) and
-vmapped over a stacked batch of models:
+`solve` (avr.pomdp.solver) is an anytime host loop around one model. Sweeps (a grid of costs,
+sensor accuracies, discounts) instead want many variants of one *structure* solved together.
+`solve_batch` runs the same algorithm (trials guided by both bounds, backups of both bounds)
+as one jitted program: a `lax.fori_loop` over `steps` rounds of `vmap(step)` over the variants,
+with in-graph pruning at fixed capacity (`solver.compact`) when a buffer fills:
 
-    models = stack_models([make_dense(...) for ...])     # leaves [V, ...]
-    values, alphas = solve_batch(models, key, num_beliefs=64, iters=200)   # values [V]
+    res = solve_batch([variant(c) for c in costs], SolverConfig(), jax.random.key(0), steps=64)
+    res.lower, res.upper      # [M] bounds at b0 of every variant
+    res.alphas[i]             # AlphaVectors (actions and owners) of variant i
 
-Each variant gets its own belief set (random exploration from b0) and its own alpha vectors.
-Every vector is the point-based backup of valid lower-bound vectors, starting from the blind
-bound R_min / (1 - gamma), so `values` are valid lower bounds at b0 (policy values).
+Variants may differ in every float leaf: rewards, transition and observation probabilities,
+initial beliefs and the discount. Their successor lists (next_x / next_y, or next_state) must be
+the same; the index tables (live (x', o) pairs, tiers, static actions) are built once from the
+union of the variants' positive entries (`bounds.prepare_batch`). Flat POMDPs whose beliefs stay
+inside observed blocks (RockSample) are solved as the block MOMDP, found on that union.
 
-Axis glossary (docs/axes.md): V variants, A actions, S states, O observations, B belief points.
+The variant axis can be sharded over devices: `shard=True` lays M over a 1-D mesh of all
+devices (`jax.sharding.NamedSharding`); M must then be a multiple of the device count.
+
+Axis glossary (docs/axes.md): M variants, A actions, X observed values, Y hidden values,
+N alpha vectors, U upper-bound points.
 """
 from __future__ import annotations
 
+import dataclasses
+import time
+from dataclasses import dataclass
 from functools import partial
+from typing import Optional, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
-from avr.pomdp.model import ModelError, POMDP, dense_transition
+from avr.pomdp.bounds import (BOUND_MAX_ITERS, Prepared, batch_axes, bound_iterations, bound_start,
+                              prepare_batch)
+from avr.pomdp.model import AlphaVectors, MOMDP, POMDP, ModelError, as_momdp
+from avr.pomdp.solver import (SolverConfig, SolverState, _Reduction, _blocks_pay, _resolve,
+                              _to_flat_vectors, blocks_to_momdp, bounds_at_start, compact, export,
+                              init, observed_blocks, step, trial_depth)
 
 Array = jax.Array
 
 
-@struct.dataclass
-class DenseModel:
-    """A small flat POMDP with dense arrays (for batching; leaves gain a leading V axis)."""
-    transition: Array    # [A, S, S'] p(s' | s, a)
-    observation: Array   # [A, S', O] p(o | a, s')
-    reward: Array        # [A, S]
-    initial: Array       # [S]
-    discount: Array      # []  (a leaf, so variants may differ in discount too)
+@dataclass(frozen=True)
+class BatchResult:
+    """Per-variant results of `solve_batch`."""
+    alphas: list          # M AlphaVectors, over the given models' states
+    lower: np.ndarray     # [M] lower bound at b0
+    upper: np.ndarray     # [M] upper bound at b0
+    time_s: float         # wall time of the whole call (compilation included)
+    steps: int
+    prepared: Prepared    # stacked (float leaves [M, ...])
+    state: SolverState    # stacked final states ([M, ...])
 
 
-def make_dense(model: POMDP) -> DenseModel:
-    """Dense copy of a (small) flat POMDP."""
-    if not isinstance(model, POMDP):
-        raise ModelError(f"make_dense: expected a flat POMDP, got {type(model).__name__}")
-    return DenseModel(transition=jnp.asarray(dense_transition(model), jnp.float32),
-                      observation=jnp.asarray(model.observation, jnp.float32),
-                      reward=jnp.asarray(model.reward, jnp.float32),
-                      initial=jnp.asarray(model.initial_belief, jnp.float32),
-                      discount=jnp.asarray(model.discount, jnp.float32))
+def _unstack(models):
+    """A sequence of models, or one stacked model (leading axis M on every array leaf)."""
+    if isinstance(models, (MOMDP, POMDP)):
+        lead = np.shape(models.next_prob)[0]
+        rank = 5 if isinstance(models, MOMDP) else 4
+        if np.ndim(models.next_prob) != rank:
+            raise ModelError("solve_batch: a single model is not a stacked batch (give a list)")
+        return [jax.tree_util.tree_map(lambda a: a[i], models) for i in range(lead)]
+    return list(models)
 
 
-def stack_models(models) -> DenseModel:
-    """Stack DenseModels of one shape into a batch (leading axis V). Names the first mismatch."""
-    models = list(models)
+def reduce_batch(models, config: SolverConfig):
+    """The variants as MOMDPs of one structure, and the shared reduction (blocks) of flat ones.
+    -> (MOMDPs, reductions per variant)."""
+    models = _unstack(models)
     if not models:
-        raise ModelError("stack_models: no models given")
-    shapes = [tuple(np.shape(m.transition)) + tuple(np.shape(m.observation)) for m in models]
-    for i, s in enumerate(shapes):
-        if s != shapes[0]:
-            raise ModelError(f"stack_models: variant {i} has shapes {s}, variant 0 has "
-                             f"{shapes[0]} (all variants must share A, S, O)")
-    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *models)
+        raise ModelError("solve_batch: no models given")
+    kinds = {type(m) for m in models}
+    if len(kinds) != 1 or not kinds <= {MOMDP, POMDP}:
+        raise ModelError(f"solve_batch: variants must all be POMDPs or all MOMDPs, got "
+                         f"{sorted(k.__name__ for k in kinds)}")
+    if isinstance(models[0], MOMDP):
+        return models, [_Reduction() for _ in models]
+    shapes = {(np.shape(m.next_prob), np.shape(m.observation)) for m in models}
+    if len(shapes) != 1:
+        raise ModelError(f"solve_batch: variants differ in shape: {sorted(shapes)}")
+    # Blocks from the union of the variants' positive entries: one partition serves all.
+    union = models[0].replace(
+        next_prob=np.mean([np.asarray(m.next_prob, np.float64) for m in models], 0),
+        observation=np.mean([np.asarray(m.observation, np.float64) for m in models], 0),
+        initial_belief=np.mean([np.asarray(m.initial_belief, np.float64) for m in models], 0))
+    block, index, sizes = observed_blocks(union)
+    s_n = models[0].num_states
+    if _blocks_pay(sizes, s_n, config.block_gain):
+        flat_map = (block, index, s_n)
+        return ([blocks_to_momdp(m, block, index, sizes) for m in models],
+                [_Reduction(flat=m, flat_map=flat_map) for m in models])
+    return [as_momdp(m) for m in models], [_Reduction(flat=m) for m in models]
 
 
-def blind_value(m: DenseModel) -> Array:
-    """The blind lower bound's scalar start: min R / (1 - gamma), as a [S] vector."""
-    return jnp.full(m.reward.shape[1], jnp.min(m.reward) / (1.0 - m.discount))
+def default_capacity(config: SolverConfig, y_n: int):
+    """(N, U) for a batch: room for four rounds of insertions (at least 1024 vectors)."""
+    per_round = config.trials * config.depth
+    n_cap = 1 << max(int(max(4 * per_round, 1024)) - 1, 1).bit_length()
+    return n_cap, 2 * n_cap
 
 
-def belief_update(m: DenseModel, b: Array, a: Array, o: Array):
-    """b [S], a [], o [] -> (posterior [S], p(o | b, a) [])."""
-    pred = b @ m.transition[a]                                              # [S']
-    post = pred * m.observation[a, :, o]
-    evidence = post.sum()
-    return jnp.where(evidence > 0, post / jnp.maximum(evidence, 1e-30), pred), evidence
+def _batched_bounds(pm: Prepared, axes: Prepared):
+    """Blind lower [M, A, X, Y] and corner upper [M, X, Y] bounds of every variant, converged
+    (or BOUND_MAX_ITERS / 20 / (1 - discount) steps, whichever is more)."""
+    gamma = float(np.max(np.asarray(pm.discount)))
+    iters = int(max(BOUND_MAX_ITERS, 20.0 / (1.0 - gamma)))
+    run = lambda kind, q: jax.vmap(lambda p, qq: bound_iterations(p, qq, iters, kind=kind)[0],
+                                   in_axes=(axes, 0))(pm, q)
+    start = lambda kind: jax.vmap(lambda p: bound_start(p, kind), in_axes=(axes,))(pm)
+    blind = run("blind", start("blind"))
+    q = run("qmdp", start("qmdp"))
+    if not pm.singleton_groups:
+        q = run("fib", q)
+    return blind, q.max(1)
 
 
-def explore_beliefs(m: DenseModel, key: Array, num_beliefs: int, alphas=None,
-                    epsilon: float = 0.3) -> Array:
-    """Belief set [B, S]: b0, then a walk from b0 with sampled observations. Actions are uniform
-    (alphas None) or epsilon-greedy in the policy of `alphas` [N, S] (PBVI's expansion along
-    the current policy, which reaches the beliefs that policy visits)."""
-    a_n, s_n, o_n = m.observation.shape
+@partial(jax.jit, static_argnames=("config", "steps", "capacity"))
+def _run(pm: Prepared, blind: Array, corner: Array, key: Array, precision: Array, *,
+         config: SolverConfig, steps: int, capacity):
+    """init, then `steps` rounds of vmap(step) with in-graph compaction of full buffers;
+    -> (states [M, ...], lower [M], upper [M])."""
+    axes = batch_axes(pm)
+    states = jax.vmap(lambda p, b, c: init(p, config, blind=b, corner=c, capacity=capacity,
+                                           precision=precision), in_axes=(axes, 0, 0))(pm, blind, corner)
+    n_cap, u_cap = capacity
+    per_round = config.trials * config.depth
+    m_n = blind.shape[0]
 
-    def step(b, k):
-        k_a, k_e, k_o = jax.random.split(k, 3)
-        a = jax.random.randint(k_a, (), 0, a_n)
-        if alphas is not None:
-            # greedy action of the best vector's one-step backup at b
-            q = backup_q(m, alphas, b[None])[0]                             # [A, S]
-            greedy = jnp.argmax(q @ b)
-            a = jnp.where(jax.random.uniform(k_e) < epsilon, a, greedy)
-        p_o = (b @ m.transition[a]) @ m.observation[a]                      # [O]
-        o = jax.random.categorical(k_o, jnp.log(jnp.maximum(p_o, 1e-30)))
-        nb, _ = belief_update(m, b, a, o)
-        return nb, nb
+    def body(_, carry):
+        states, key = carry
+        key, sub = jax.random.split(key)
+        full = (states.num_lower + per_round > config.fill_ratio * n_cap) | \
+            (states.num_upper + per_round > config.fill_ratio * u_cap) | states.overflow
 
-    _, walk = jax.lax.scan(step, m.initial, jax.random.split(key, num_beliefs - 1))
-    return jnp.concatenate([m.initial[None], walk], axis=0)
+        def prune(s):
+            pruned = jax.vmap(lambda st: compact(st, config))(s)
+            pick = lambda a, b: jnp.where(full.reshape((m_n,) + (1,) * (a.ndim - 1)), a, b)
+            return jax.tree_util.tree_map(pick, pruned, s)
 
+        # The predicate is over all variants (unbatched), so the pruning runs only when needed.
+        states = jax.lax.cond(jnp.any(full), prune, lambda s: s, states)
+        states, _ = jax.vmap(lambda p, s, k: step(p, s, k, config),
+                             in_axes=(axes, 0, 0))(pm, states, jax.random.split(sub, m_n))
+        return states, key
 
-def backup_q(m: DenseModel, alphas: Array, beliefs: Array) -> Array:
-    """Backed-up Q vectors at every belief. alphas [N, S], beliefs [B, S] -> [B, A, S]."""
-    # g[a, o, n, s] = gamma sum_s' T[a, s, s'] O[a, s', o] alpha_n[s']
-    g = m.discount * jnp.einsum("ast,ato,nt->aons", m.transition, m.observation, alphas,
-                                precision=jax.lax.Precision.HIGHEST)
-    scores = jnp.einsum("aons,bs->baon", g, beliefs,
-                        precision=jax.lax.Precision.HIGHEST)                # [B, A, O, N]
-    best = jnp.argmax(scores, axis=-1)                                      # [B, A, O]
-    a_ix = jnp.arange(g.shape[0])[None, :, None]
-    o_ix = jnp.arange(g.shape[1])[None, None, :]
-    chosen = g[a_ix, o_ix, best]                                            # [B, A, O, S]
-    return m.reward[None] + chosen.sum(2)                                   # [B, A, S]
+    states, _ = jax.lax.fori_loop(0, steps, body, (states, key))
+    lower, upper = jax.vmap(lambda p, s: bounds_at_start(p, s, config), in_axes=(axes, 0))(pm, states)
+    return states, lower, upper
 
 
-def backup(m: DenseModel, alphas: Array, beliefs: Array) -> Array:
-    """One point-based backup at every belief. alphas [N, S], beliefs [B, S] -> new [B, S]."""
-    q = backup_q(m, alphas, beliefs)                                        # [B, A, S]
-    act = jnp.argmax(jnp.einsum("bas,bs->ba", q, beliefs,
-                                precision=jax.lax.Precision.HIGHEST), axis=-1)
-    return q[jnp.arange(q.shape[0]), act]                                   # [B, S]
+def _shard(tree, axes, mesh):
+    """Lay the leading (variant) axis of the batched leaves over the mesh; replicate the rest."""
+    from jax.sharding import NamedSharding, PartitionSpec as P
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    ax = treedef.flatten_up_to(axes) if axes is not None else [0] * len(leaves)
+    out = [jax.device_put(l, NamedSharding(mesh, P("variants") if a == 0 else P()))
+           for l, a in zip(leaves, ax)]
+    return jax.tree_util.tree_unflatten(treedef, out)
 
 
-@partial(jax.jit, static_argnames=("num_beliefs", "iters", "expansions"))
-def solve_one(m: DenseModel, key: Array, num_beliefs: int = 64, iters: int = 200,
-              expansions: int = 3):
-    """PBVI on one model: -> (value at b0 [], alphas [B, S]).
-
-    The belief set starts as a uniform-action walk; each of `expansions` rounds runs `iters`
-    backups, then replaces the set by an epsilon-greedy walk of the current policy (keeping the
-    vectors, which stay valid lower bounds)."""
-    keys = jax.random.split(key, expansions + 1)
-    beliefs = explore_beliefs(m, keys[0], num_beliefs)
-    alphas = jnp.broadcast_to(blind_value(m), beliefs.shape)
-    for r in range(expansions + 1):
-        if r > 0:
-            beliefs = explore_beliefs(m, keys[r], num_beliefs, alphas)
-            alphas = backup(m, alphas, beliefs)      # vectors re-anchored at the new beliefs
-        alphas = jax.lax.fori_loop(0, iters, lambda _, al: backup(m, al, beliefs), alphas)
-    return jnp.max(alphas @ m.initial), alphas
-
-
-@partial(jax.jit, static_argnames=("num_beliefs", "iters", "expansions"))
-def solve_batch(models: DenseModel, key: Array, num_beliefs: int = 64, iters: int = 200,
-                expansions: int = 3):
-    """PBVI on V stacked variants in one call: -> (values [V], alphas [V, B, S])."""
-    keys = jax.random.split(key, models.reward.shape[0])
-    return jax.vmap(lambda m, k: solve_one(m, k, num_beliefs, iters, expansions))(models, keys)
-
-
-def tiger_variant(accuracy: float = 0.85, listen_cost: float = 1.0, penalty: float = 100.0,
-                  prize: float = 10.0, discount: float = 0.95) -> DenseModel:
-    """The Tiger problem with its parameters exposed (states tiger-left/right; actions listen,
-    open-left, open-right; observations obs-left/right)."""
-    if not 0.0 <= accuracy <= 1.0:
-        raise ModelError(f"tiger_variant: accuracy={accuracy} is not a probability")
-    eye, uni = np.eye(2), np.full((2, 2), 0.5)
-    obs_listen = np.array([[accuracy, 1 - accuracy], [1 - accuracy, accuracy]])
-    return DenseModel(
-        transition=jnp.asarray(np.stack([eye, uni, uni]), jnp.float32),
-        observation=jnp.asarray(np.stack([obs_listen, uni, uni]), jnp.float32),
-        reward=jnp.asarray([[-listen_cost, -listen_cost], [-penalty, prize], [prize, -penalty]],
-                           jnp.float32),
-        initial=jnp.asarray([0.5, 0.5], jnp.float32),
-        discount=jnp.asarray(discount, jnp.float32))
+def solve_batch(models: Sequence, config: Optional[SolverConfig] = None, key=None, *,
+                steps: int = 64, precision: float = 1e-3, capacity=None,
+                shard: bool = False) -> BatchResult:
+    """Solve M same-structure variants together: `steps` rounds of the solver's `step`, vmapped
+    over the variants inside one jitted program. models: a sequence of POMDPs or of MOMDPs (or
+    one stacked model). Returns each variant's AlphaVectors (with actions and owners: they feed
+    `simulate` and `.policy` export) and its lower / upper bound at b0 (valid bounds whatever
+    `steps` is). Root splits (`solve` on TagAvoid-like b0) are not done here."""
+    t0 = time.perf_counter()
+    config = SolverConfig() if config is None else config
+    key = jax.random.key(0) if key is None else key
+    momdps, reds = reduce_batch(models, config)
+    with jax.default_matmul_precision("highest"):
+        pm = prepare_batch(momdps)
+        y_n = pm.reward.shape[-1]
+        config = _resolve(config, float(np.max(np.asarray(pm.discount))), y_n)
+        capacity = tuple(default_capacity(config, y_n) if capacity is None else capacity)
+        if capacity[0] < 2 * config.trials * config.depth or capacity[1] < 2 * config.trials * config.depth:
+            raise ValueError(f"solve_batch: capacity {capacity} must hold two rounds "
+                             f"(2 * trials * depth = {2 * config.trials * config.depth})")
+        axes = batch_axes(pm)
+        m_n = len(momdps)
+        if shard:
+            from jax.sharding import Mesh
+            devices = np.asarray(jax.devices())
+            if m_n % len(devices):
+                raise ValueError(f"solve_batch: {m_n} variants cannot be split evenly over "
+                                 f"{len(devices)} devices")
+            mesh = Mesh(devices, ("variants",))
+            pm = _shard(pm, axes, mesh)
+        blind, corner = _batched_bounds(pm, axes)
+        states, lower, upper = _run(pm, blind, corner, key, jnp.float32(precision),
+                                    config=config, steps=int(steps), capacity=capacity)
+        states = jax.block_until_ready(states)
+    host = jax.device_get(states)
+    pm_host = jax.device_get(pm)
+    alphas = []
+    for i in range(m_n):
+        pick = lambda a, ax: a if ax is None else a[i]
+        pm_i = jax.tree_util.tree_map(pick, pm_host, axes)
+        st_i = jax.tree_util.tree_map(lambda a: a[i], host)
+        al = export(pm_i, st_i, config)
+        alphas.append(_to_flat_vectors(al, reds[i], np.asarray(pm_i.reward),
+                                       float(np.asarray(pm_i.discount))))
+    return BatchResult(alphas=alphas, lower=np.asarray(lower, np.float64),
+                       upper=np.asarray(upper, np.float64), time_s=time.perf_counter() - t0,
+                       steps=int(steps), prepared=pm, state=states)
