@@ -229,8 +229,11 @@ def render_cached(cfg: Config, workspace: int, season: str) -> np.ndarray:
     return imgs
 
 
-def prepare_workspace(cfg: Config, workspace: int, out: Path) -> dict:
-    """Images -> classifier -> PDVs of every domain. Returns dict of PDVs [C, L, C] per role."""
+def prepare_workspace(cfg: Config, workspace: int, out: Path, reuse: Path | None = None) -> dict:
+    """Images -> classifier -> PDVs of every domain. Returns dict of PDVs [C, L, C] per role.
+
+    reuse: a previous run's output folder of the same config: its pdv_wsN.npz (the PDVs of the
+    CNN trained there) replaces training; its summary.json supplies the training record."""
     import jax
     from avr.vpr.classifier import predict_pdv, preprocess, save_checkpoint, train_classifier
     sc = cfg.scene
@@ -249,6 +252,20 @@ def prepare_workspace(cfg: Config, workspace: int, out: Path) -> dict:
                                             length_m=cfg.nclt.length_m, progress=bar.update)[0]
     else:
         imgs = {role: render_cached(cfg, workspace, getattr(cfg.domains, role)) for role in roles}
+    if reuse is not None:
+        name = f"WS{workspace + 1}"
+        data = np.load(reuse / f"pdv_{name.lower()}.npz")
+        pdv = {role: data[f"pdv_{role}"] for role in roles}
+        acc = {role: float((p.argmax(-1) == np.arange(k)[:, None]).mean()) for role, p in pdv.items()}
+        old = json.loads((reuse / "summary.json").read_text()) if (reuse / "summary.json").is_file() else {}
+        rec = old.get("workspaces", {}).get(name, {}).get("classifier", {})
+        history = [{"epoch": cfg.classifier.epochs, "loss": rec.get("final_loss", float("nan")),
+                    "accuracy": rec.get("final_batch_accuracy", float("nan"))}]
+        _log(f"{name}: PDVs reused from {reuse}; single-view accuracy " +
+             ", ".join(f"{r} {100 * a:.1f}%" for r, a in acc.items()))
+        sample = {role: im[:, ::75][:, :3] for role, im in imgs.items()}
+        return dict(pdv=pdv, accuracy=acc, history=history, train_s=rec.get("train_s", float("nan")),
+                    sample=sample)
     flat = lambda a: preprocess(a.reshape((-1,) + a.shape[2:]), cfg.classifier.input_size)
     labels = np.repeat(np.arange(k), length)
     t0 = time.perf_counter()
@@ -283,10 +300,11 @@ def build_planner(cfg: Config, image_obs: np.ndarray, costs: Costs, timeout: flo
     model = build_momdp(grid, image_obs, costs, cfg.task.discount, horizon=cfg.task.horizon)
     shape = (model.num_actions, model.num_x, model.num_y, model.num_observations)
     if shape not in _WARM:
-        # The solver skips a round that it expects to overrun the timeout, estimating a round
-        # after buffer growth by the first (compiling) round of the call; a throw-away solve
-        # compiles first, so the real solve's timeout is spent on rounds, not on compilation.
-        solve(model, timeout=min(5.0, timeout), precision=cfg.solver.precision, seed=seed)
+        # The solver stops at its deadline even while compiling (trivial bounds if nothing
+        # compiled in time), and keeps compiled rounds across solves: a throw-away solve with the
+        # same timeout compiles first, so the real solve's timeout is spent on rounds. (A 5 s
+        # warm-up left the full run's first solve at the trivial bounds at a load of ~16.)
+        solve(model, timeout=timeout, precision=cfg.solver.precision, seed=seed)
         _WARM.add(shape)
     res = solve(model, timeout=timeout, precision=cfg.solver.precision, seed=seed)
     planner = Planner(model=model, alphas=res.alphas, image_obs=np.asarray(image_obs, np.float32),
@@ -547,6 +565,9 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--no-sweep", action="store_true")
     ap.add_argument("--no-ablations", action="store_true")
+    ap.add_argument("--reuse-pdv", metavar="DIR", default=None,
+                    help="take each workspace's PDVs from DIR/pdv_wsN.npz (a run of the same config) "
+                         "instead of training the CNN again")
     args = ap.parse_args(argv)
     try:
         cfg = load_config(args.config, args.set)
@@ -569,7 +590,7 @@ def main(argv=None) -> int:
     samples = None
     for ws in cfg.workspaces:
         name = f"WS{ws + 1}"
-        prep = prepare_workspace(cfg, ws, out)
+        prep = prepare_workspace(cfg, ws, out, Path(args.reuse_pdv) if args.reuse_pdv else None)
         prep_by_ws[ws] = prep
         if samples is None:
             samples = prep["sample"]
@@ -618,6 +639,7 @@ def main(argv=None) -> int:
             plot_beliefs(traces, routes, starts, out / "vpr_beliefs.png", cfg.plot_episodes,
                          cfg.scene.route_length)
     summary = dict(meta=dict(config=str(args.config), overrides=list(args.set), commit=_git_commit(),
+                             reuse_pdv=args.reuse_pdv,
                              eval_seeds=cfg.eval.seeds, discount=cfg.task.discount,
                              horizon=cfg.task.horizon, refine=cfg.task.refine, obs_kind=cfg.obs.kind,
                              classifier=dataclasses.asdict(cfg.classifier),
