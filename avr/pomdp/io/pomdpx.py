@@ -32,7 +32,7 @@ import numpy as np
 from avr.pomdp.io.common import (check_reward_range, compact_slots, expected_reward,
                                  model_error_line, pack_rows, parse_floats)
 from avr.pomdp.io.errors import ParseError, float_formatter, format_float
-from avr.pomdp.model import ROW_SUM_TOL, ModelError, MOMDP, POMDP, make_momdp, make_pomdp
+from avr.pomdp.model import ROW_SUM_TOL, ModelError, MOMDP, POMDP, as_momdp, make_momdp, make_pomdp
 
 # Largest dense factor table we fill (a CPT over all its parents and its variable).
 _MAX_TABLE = 64_000_000
@@ -825,21 +825,14 @@ def write_pomdpx(model, path) -> None:
     momdp = isinstance(model, MOMDP)
     if not momdp and not isinstance(model, POMDP):
         raise TypeError(f"write_pomdpx needs a POMDP or MOMDP, got {type(model).__name__}")
-    if momdp:
-        nx, ny = np.asarray(model.next_x), np.asarray(model.next_y)
-        p = np.asarray(model.next_prob, dtype=np.float64)
-        obs = np.asarray(model.observation, dtype=np.float64)
-        rew = np.asarray(model.reward, dtype=np.float64)
-        ix, iy = np.asarray(model.initial_x, np.float64), np.asarray(model.initial_y, np.float64)
-        xn, yn = model.x_names, model.y_names
-    else:
-        ny = np.asarray(model.next_state)[:, None]
-        nx = np.zeros_like(ny)
-        p = np.asarray(model.next_prob, dtype=np.float64)[:, None]
-        obs = np.asarray(model.observation, dtype=np.float64)[:, None]
-        rew = np.asarray(model.reward, dtype=np.float64)[:, None]
-        ix, iy = np.ones(1), np.asarray(model.initial_belief, np.float64)[None]
-        xn, yn = (), model.state_names
+    # One POMDP -> MOMDP conversion (model.as_momdp): a flat POMDP is X = 1, Y = S.
+    m = as_momdp(model)
+    nx, ny = np.asarray(m.next_x), np.asarray(m.next_y)
+    p = np.asarray(m.next_prob, dtype=np.float64)
+    obs = np.asarray(m.observation, dtype=np.float64)
+    rew = np.asarray(m.reward, dtype=np.float64)
+    ix, iy = np.asarray(m.initial_x, np.float64), np.asarray(m.initial_y, np.float64)
+    xn, yn = (model.x_names, model.y_names) if momdp else ((), model.state_names)
     A, X, Y, K = p.shape
     O = obs.shape[-1]
     an = _value_names(model.action_names, A, "a")
