@@ -30,21 +30,20 @@ def build(pm, vectors: int, points: int, seed: int):
     blind = np.asarray(blind_lower(pm))
     corner = np.asarray(fib_upper(pm)).max(0)
     iy = np.asarray(pm.initial_y)
-    base = S._initial_vectors(pm, blind, iy)
     n = vectors * x_n
     own = np.repeat(np.arange(x_n), vectors).astype(np.int32)
     vals = (blind.min(0)[own] + rng.normal(0, 0.1, (n, y_n))).astype(np.float32)
-    vec = (np.concatenate([base[0], vals]), np.concatenate([base[1], iy[own]]),
-           np.concatenate([base[2], np.zeros(n, np.int32)]), np.concatenate([base[3], own]))
     m = points * x_n
     pown = np.repeat(np.arange(x_n), points).astype(np.int32)
     pb = iy[pown].astype(np.float32)
     pts = (pb, (np.sum(pb * corner[pown], -1) - 1.0).astype(np.float32), pown)
-    n_cap = S._pow2(len(vec[2]) + 64)
-    m_cap = S._pow2(m + 64)
-    single_x = x_n == 1
-    c_cap, p_cap = (1, 1) if single_x else (n_cap, m_cap)
-    return S._build_state(pm, vec, pts, corner, n_cap, c_cap, m_cap, p_cap), rng
+    cfg = S._resolve(S.SolverConfig(), float(np.asarray(pm.discount)), y_n)
+    cap = (S._pow2(a_n * x_n + n + 64), S._pow2(m + 64))
+    st = S.init(pm, cfg, blind=blind, corner=corner, capacity=cap)
+    base = S._host_contents(st)[0]
+    vec = (np.concatenate([base[0], vals]), np.concatenate([base[1], iy[own]]),
+           np.concatenate([base[2], np.zeros(n, np.int32)]), np.concatenate([base[3], own]))
+    return S.with_contents(st, vec, pts, cap), rng
 
 
 def time_call(fn, args, repeats: int) -> float:
@@ -81,8 +80,8 @@ def main(argv=None) -> None:
         return jax.jit(lambda st, xs, bs: jax.vmap(
             lambda x, b: S._backup_point(pm, st, x, b, single_x))(xs, bs))
 
-    zero_saw = lambda st, o, r, *rest: jnp.zeros(r.shape[:-1], r.dtype)
-    zero_low = lambda st, o, r, *rest: (jnp.zeros(r.shape[:-1], r.dtype),
+    zero_saw = lambda cfg, st, o, r, *rest: jnp.zeros(r.shape[:-1], r.dtype)
+    zero_low = lambda cfg, st, o, r, *rest: (jnp.zeros(r.shape[:-1], r.dtype),
                                         jnp.zeros(r.shape[:-1], jnp.int32))
     # Whichever of these the solver version has (older ones lack the grouped-row kernels).
     names = dict(saw=["_upper_saw", "_upper_saw_tiers"],
@@ -108,7 +107,7 @@ def main(argv=None) -> None:
     info = dict(problem=args.problem.name, shape=dict(A=a_n, X=x_n, Y=y_n, L=pm.live_n),
                 tiers=[list(r.shape[1:]) for r in getattr(pm, "tier_rows", ())],
                 static_actions=len(getattr(pm, "static_a", ())),
-                batch=args.batch, vectors_per_owner=int(st.lcnt.max()) if not single_x else int(st.ln),
+                batch=args.batch, vectors_per_owner=int(st.lower_count.max()) if not single_x else int(st.num_lower),
                 points_per_owner=args.points, device=str(jax.devices()[0]),
                 ms={k: 1e3 * v for k, v in {**rows, **parts}.items()})
     args.out.mkdir(parents=True, exist_ok=True)

@@ -1,16 +1,25 @@
-"""Many problem variants in one vmapped call vs one after another (avr.pomdp.batch PBVI).
+"""solve_batch on many variants of one task against `solve` run on them one after another.
 
-    python -m experiments.bench_batch --out DIR [--variants 64] [--beliefs 64] [--iters 200]
+    python -m experiments.bench_batch --out DIR [--task vpr|rocksample|both] [--variants 256]
+        [--steps 60] [--sequential 8] [--seq-timeout 30]
 
-V Tiger variants (sensor accuracy 0.55..0.95, listening cost 0.5..2) are solved by the same
-jitted PBVI, (a) as one `solve_batch` call vmapped over the variants, (b) by `solve_one` called
-V times (compiled once). Compile time is measured separately; times are the best of --repeats.
-Writes bench_batch.{csv,md,json} and value_vs_accuracy.png to DIR; prints jax.devices().
+Tasks:
+  vpr         paper 1's task (avr.vpr.task.build_momdp, refine 2: X = 18, Y = 4 route classes,
+              A = 10), with a fixed synthetic image-observation model (12 PDV bins; the real one
+              needs the CNN) and variants image cost C_b x move cost C_l x discount;
+  rocksample  ../shared/benchmarks/RockSample_4_4.pomdp with variants reward scale x discount x
+              sensor sharpness (observation probabilities raised to a power and renormalised).
+For each task: one `solve_batch` call on all variants (compilation included), then `solve(variant,
+timeout=--seq-timeout)` on the first `--sequential` variants one after another. Reports, per
+task, the batch time, the measured sequential time per variant and the sequential total for all
+variants extrapolated from it (labelled as such when --sequential < --variants), the ratio, and
+for the variants solved both ways the worst relative lower-bound difference. Writes
+DIR/bench_batch.{json,md}.
 """
 from __future__ import annotations
 
 import argparse
-import csv
+import itertools
 import json
 import sys
 import time
@@ -19,98 +28,132 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from avr.pomdp import batch
+REPO = Path(__file__).resolve().parents[1]
+BENCHMARKS = REPO.parent / "shared" / "benchmarks"
 
 
 def _log(msg: str) -> None:
     print(f"[bench_batch {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
-def variants(n: int):
-    acc = np.linspace(0.55, 0.95, n)
-    cost = np.tile([0.5, 1.0, 2.0, 1.5], (n + 3) // 4)[:n]
-    return acc, cost, [batch.tiger_variant(accuracy=float(a), listen_cost=float(c))
-                       for a, c in zip(acc, cost)]
+def vpr_variants(n: int, seed: int = 0):
+    from avr.vpr.task import Costs, Grid, build_momdp
+    grid = Grid(route_length=225, refine=2)
+    rng = np.random.default_rng(seed)
+    k, o_img = 4, 12
+    # a classifier-like PDV model: the true class's bins are likelier, sharper at some viewpoints
+    sharp = rng.uniform(0.5, 3.0, grid.num_points)
+    obs = np.empty((grid.num_points, k, o_img))
+    for g in range(grid.num_points):
+        for c in range(k):
+            w = rng.dirichlet(np.ones(o_img))
+            w[3 * c:3 * c + 3] += sharp[g] * np.array([0.2, 0.5, 1.0])
+            obs[g, c] = w / w.sum()
+    grid_c = np.linspace(1.0, 10.0, 8)
+    grid_l = np.linspace(5.0, 30.0, 8)
+    grid_g = [0.9, 0.93, 0.95, 0.97]
+    combos = list(itertools.product(grid_c, grid_l, grid_g))[:n]
+    models = [build_momdp(grid, obs, Costs(image_cost=float(cb), move_cost=float(cl)), float(gm))
+              for cb, cl, gm in combos]
+    return models, [dict(image_cost=float(cb), move_cost=float(cl), discount=gm)
+                    for cb, cl, gm in combos]
 
 
-def _best_time(fn, repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - t0)
-    return best
+def rocksample_variants(n: int):
+    from avr.pomdp.io import load_model
+    from avr.pomdp.model import make_pomdp
+    base = load_model(BENCHMARKS / "RockSample_4_4.pomdp")
+    combos = list(itertools.product([0.5, 1.0, 1.5, 2.0], [0.9, 0.93, 0.95, 0.97],
+                                    [0.5, 1.0, 1.5, 2.0]))[:n]
+    models = []
+    for scale, gamma, power in combos:
+        z = np.asarray(base.observation, np.float64) ** power
+        z = z / z.sum(-1, keepdims=True)
+        models.append(make_pomdp(None, z, scale * np.asarray(base.reward, np.float64), gamma,
+                                 np.asarray(base.initial_belief), next_state=base.next_state,
+                                 next_prob=base.next_prob))
+    return models, [dict(reward_scale=s, discount=g, sensor_power=p) for s, g, p in combos]
+
+
+def run_task(name, models, params, args):
+    from avr.pomdp.batch import solve_batch
+    from avr.pomdp.solver import SolverConfig, solve
+    cfg = SolverConfig(trials=args.trials, depth=args.depth)
+    cap = (args.vectors, 2 * args.vectors)
+    _log(f"{name}: solve_batch on {len(models)} variants, {args.steps} steps, {cfg.trials} "
+         f"trials of depth {cfg.depth}, capacity {cap}")
+    t0 = time.perf_counter()
+    res = solve_batch(models, cfg, jax.random.key(args.seed), steps=args.steps,
+                      precision=args.precision, capacity=cap)
+    t_batch = time.perf_counter() - t0
+    _log(f"{name}: batch {t_batch:.1f} s; gap mean {np.mean(res.upper - res.lower):.4g}, "
+         f"max {np.max(res.upper - res.lower):.4g}")
+    seq = []
+    t_seq = 0.0
+    for i in range(min(args.sequential, len(models))):
+        r = solve(models[i], timeout=args.seq_timeout, precision=args.precision)
+        t_seq += r.time_s
+        seq.append(dict(i=i, lower=r.lower, upper=r.upper, time_s=r.time_s))
+        _log(f"{name}: solve #{i} {r.time_s:.1f} s  {r.lower:.4f} / {r.upper:.4f}   "
+             f"batch {res.lower[i]:.4f} / {res.upper[i]:.4f}")
+    n_seq = len(seq)
+    per = t_seq / max(n_seq, 1)
+    total = per * len(models)
+    rel = [abs(res.lower[s["i"]] - s["lower"]) / max(abs(s["lower"]), 1e-9) for s in seq]
+    return dict(task=name, variants=len(models), steps=args.steps, batch_s=round(t_batch, 2),
+                sequential_measured=n_seq, sequential_s_measured=round(t_seq, 2),
+                sequential_s_per_variant=round(per, 2),
+                sequential_s_all=round(total, 1), extrapolated=n_seq < len(models),
+                ratio=round(total / t_batch, 2),
+                worst_rel_lower_diff=round(float(max(rel)) if rel else float("nan"), 5),
+                batch_lower_minus_solve=[round(float(res.lower[s["i"]] - s["lower"]), 5) for s in seq],
+                upper_ge_lower=bool(np.all(res.upper >= res.lower - 1e-4)),
+                gap_mean=float(np.mean(res.upper - res.lower)),
+                gap_max=float(np.max(res.upper - res.lower)),
+                lower=res.lower.tolist(), upper=res.upper.tolist(), params=params, sequential=seq,
+                num_vectors=[a.num_vectors for a in res.alphas])
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", required=True, type=Path)
-    ap.add_argument("--variants", type=int, default=64)
-    ap.add_argument("--beliefs", type=int, default=64)
-    ap.add_argument("--iters", type=int, default=200)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--task", choices=["vpr", "rocksample", "both"], default="both")
+    ap.add_argument("--variants", type=int, default=0, help="0: 256 for vpr, 64 for rocksample")
+    ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--sequential", type=int, default=8)
+    ap.add_argument("--trials", type=int, default=4, help="trials per step and variant")
+    ap.add_argument("--depth", type=int, default=32, help="trial depth (both tasks end early)")
+    ap.add_argument("--vectors", type=int, default=1024, help="vector capacity (points: 2x)")
+    ap.add_argument("--seq-timeout", type=float, default=30.0)
+    ap.add_argument("--precision", type=float, default=1e-3)
+    ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
-    if args.variants < 1 or args.beliefs < 2 or args.iters < 1:
-        ap.error("--variants >= 1, --beliefs >= 2 and --iters >= 1 are required")
+    if not jax.config.jax_compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", str(REPO / ".cache" / "jax"))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     args.out.mkdir(parents=True, exist_ok=True)
-    device = str(jax.devices()[0].device_kind) if jax.devices() else "unknown"
-    _log(f"jax {jax.__version__} devices: {jax.devices()}")
-    acc, cost, models = variants(args.variants)
-    stacked = batch.stack_models(models)
-    key = jax.random.key(0)
-    keys = jax.random.split(key, args.variants)
-    kw = dict(num_beliefs=args.beliefs, iters=args.iters)
-
-    t0 = time.perf_counter()
-    values, _ = jax.block_until_ready(batch.solve_batch(stacked, key, **kw))
-    compile_batch = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    jax.block_until_ready(batch.solve_one(models[0], keys[0], **kw))
-    compile_one = time.perf_counter() - t0
-    _log(f"compiled: batch {compile_batch:.1f} s, one {compile_one:.1f} s")
-
-    t_batch = _best_time(lambda: batch.solve_batch(stacked, key, **kw), args.repeats)
-    _log(f"vmapped: {t_batch:.3f} s for {args.variants} variants")
-    seq_vals = []
-
-    def sequential():
-        seq_vals.clear()
-        for m, k in zip(models, keys):
-            seq_vals.append(batch.solve_one(m, k, **kw)[0])
-        return seq_vals
-    t_seq = _best_time(sequential, args.repeats)
-    _log(f"one after another: {t_seq:.3f} s")
-    agree = float(np.max(np.abs(np.asarray(values) - np.asarray(seq_vals))))
-
-    row = dict(device=device, variants=args.variants, beliefs=args.beliefs, iters=args.iters,
-               vmapped_s=round(t_batch, 4), sequential_s=round(t_seq, 4),
-               speedup=round(t_seq / t_batch, 2), compile_vmapped_s=round(compile_batch, 2),
-               compile_one_s=round(compile_one, 2), max_value_difference=agree)
-    with open(args.out / "bench_batch.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(row))
-        w.writeheader(); w.writerow(row)
-    (args.out / "bench_batch.json").write_text(json.dumps(
-        dict(row, accuracy=acc.tolist(), listen_cost=cost.tolist(),
-             values=np.asarray(values).tolist()), indent=2))
-    md = ["| device | variants | beliefs x iters | vmapped s | one after another s | speed-up | "
-          "compile (vmapped / one) s | max value difference |", "|---|---|---|---|---|---|---|---|",
-          f"| {device} | {args.variants} | {args.beliefs} x {args.iters} | {t_batch:.3f} | "
-          f"{t_seq:.3f} | {t_seq / t_batch:.1f}x | {compile_batch:.1f} / {compile_one:.1f} | "
-          f"{agree:.2e} |"]
+    device = f"{jax.devices()[0].platform}: {jax.devices()[0].device_kind} x{len(jax.devices())}"
+    import os
+    rows = []
+    tasks = ["vpr", "rocksample"] if args.task == "both" else [args.task]
+    for t in tasks:
+        n = args.variants or (256 if t == "vpr" else 64)
+        models, params = vpr_variants(n) if t == "vpr" else rocksample_variants(n)
+        rows.append(run_task(t, models, params, args))
+    meta = dict(device=device, load=os.getloadavg(), command="python -m experiments.bench_batch " +
+                " ".join(argv if argv is not None else sys.argv[1:]))
+    (args.out / "bench_batch.json").write_text(json.dumps(dict(meta=meta, rows=rows), indent=1))
+    md = [f"device: {device}; load average at the end {meta['load'][0]:.1f}", "",
+          "| task | variants | steps | solve_batch s | solve() measured (n, s) | solve() s per "
+          "variant | one after another, all variants s | ratio | worst rel. lower diff | upper >= lower |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        ext = " (extrapolated)" if r["extrapolated"] else ""
+        md.append(f"| {r['task']} | {r['variants']} | {r['steps']} | {r['batch_s']} | "
+                  f"{r['sequential_measured']}, {r['sequential_s_measured']} | "
+                  f"{r['sequential_s_per_variant']} | {r['sequential_s_all']}{ext} | "
+                  f"{r['ratio']}x | {r['worst_rel_lower_diff']} | {r['upper_ge_lower']} |")
     (args.out / "bench_batch.md").write_text("\n".join(md) + "\n")
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-        fig, ax = plt.subplots(figsize=(5, 3.2))
-        for c in np.unique(cost):
-            sel = cost == c
-            ax.plot(acc[sel], np.asarray(values)[sel], "o-", ms=3, label=f"listen cost {c:g}")
-        ax.set_xlabel("sensor accuracy"); ax.set_ylabel("value at b0 (PBVI lower bound)")
-        ax.set_title(f"{args.variants} Tiger variants, one vmapped call"); ax.legend(fontsize=8)
-        fig.tight_layout(); fig.savefig(args.out / "value_vs_accuracy.png", dpi=120)
-    except ImportError:
-        _log("matplotlib missing: no plot")
     print("\n".join(md))
     return 0
 

@@ -13,8 +13,8 @@ problem (and the solver's anytime lines every few seconds) on stderr.
     python -m experiments.bench_solver --out DIR [--problems Tiger,RockSample_4_4] [--timeout 60]
         [--batch-variants 64]
 
---batch-variants N also times N Tiger variants solved in one vmapped call against one after
-another (`experiments.bench_batch`, written to DIR/batch).
+--batch-variants N also runs `experiments.bench_batch` with N variants per task (solve_batch against
+`solve` one after another, written to DIR/batch).
 
 Runs on whatever device jax picks (CPU, or a GPU if the jax build has one); the device is
 printed and recorded. SARSOP's reference values are read from the benchmarks README.
@@ -202,7 +202,7 @@ def main(argv=None) -> int:
     log(f"jax {jax.__version__} devices: {devices}")
     device = f"{devices[0].platform}: {getattr(devices[0], 'device_kind', '')} " \
              f"({platform.node()}, {os.cpu_count()} CPUs)"
-    trials = args.trials or solver_mod.DEFAULT_TRIALS
+    trials = args.trials or solver_mod.SolverConfig().trials
     meta = dict(device=device, devices=[str(d) for d in devices], jax=jax.__version__,
                 timeout=args.timeout, trials=trials, seed=args.seed,
                 command="python -m experiments.bench_solver " + " ".join(sys.argv[1:] if argv is None else argv),
@@ -227,7 +227,7 @@ def main(argv=None) -> int:
     log(f"wrote {args.out}/bench_solver.csv, .md, .json")
     if args.batch_variants:
         from experiments import bench_batch
-        log(f"batch: {args.batch_variants} Tiger variants, vmapped vs one after another")
+        log(f"batch: {args.batch_variants} variants per task, solve_batch vs one after another")
         bench_batch.main(["--out", str(args.out / "batch"), "--variants", str(args.batch_variants)])
     return 0
 
