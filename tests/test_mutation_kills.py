@@ -1,0 +1,180 @@
+"""Tests aimed at bugs that once survived the suite (issue 13's planted-bug list) and at the
+survivors of the mutation run (docs/testing.md). Each names the bug it catches.
+"""
+from __future__ import annotations
+
+import itertools
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from avr.pomdp.model import AlphaVectors, make_momdp, make_pomdp
+
+
+# ----------------------------------------------------------------------------------------------
+# Belief filter: the zero-evidence fallback returns a distribution (flat and mixed)
+
+def test_flat_zero_evidence_posterior_is_normalised():
+    """Bug: the fallback returned the predicted mass itself (sums to p(reach) < 1)."""
+    from avr.pomdp.belief import belief_update
+    # 3 states; action 0 moves 0 -> 1, 1 -> 1, 2 -> 2; observation 1 only possible at state 2.
+    t = np.zeros((1, 3, 3))
+    t[0, 0, 1] = t[0, 1, 1] = t[0, 2, 2] = 1.0
+    z = np.array([[[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]]])
+    m = make_pomdp(t, z, np.zeros((1, 3)), 0.9, np.array([0.2, 0.3, 0.5]))
+    b = jnp.asarray([0.2, 0.3, 0.0]) / 0.5                     # no mass on state 2
+    post, ev = belief_update(m, b, 0, 1)                       # observation 1: impossible
+    assert float(ev) == 0.0
+    np.testing.assert_allclose(float(post.sum()), 1.0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(post), [0.0, 1.0, 0.0], atol=1e-6)   # predicted, normalised
+    post, ev = belief_update(m, b, 0, 0)
+    np.testing.assert_allclose(np.asarray(post), [0.0, 1.0, 0.0], atol=1e-6)
+    assert float(ev) == pytest.approx(1.0)
+
+
+def test_momdp_zero_evidence_posteriors_sum_to_one_everywhere():
+    """Every (x, b, a, x', o) of a random sparse MOMDP: the posterior is a distribution."""
+    from avr.pomdp.belief import momdp_belief_update
+    rng = np.random.default_rng(0)
+    a_n, x_n, y_n, o_n = 2, 2, 3, 2
+    joint = rng.dirichlet(np.ones(x_n * y_n), size=(a_n, x_n, y_n))
+    joint[joint < 0.2] = 0
+    joint[..., 0] += (joint.sum(-1) == 0)
+    joint /= joint.sum(-1, keepdims=True)
+    order = np.argsort(-joint, -1, kind="stable")
+    z = rng.dirichlet(np.ones(o_n), size=(a_n, x_n, y_n))
+    z[z < 0.3] = 0
+    z[..., 0] += (z.sum(-1) == 0)
+    m = make_momdp(order // y_n, order % y_n, np.take_along_axis(joint, order, -1),
+                   z / z.sum(-1, keepdims=True), np.zeros((a_n, x_n, y_n)), np.ones(x_n) / x_n,
+                   np.full(y_n, 1 / y_n), 0.9)
+    for b in (np.array([1.0, 0, 0]), np.array([0, 0.5, 0.5]), np.full(3, 1 / 3)):
+        for x, a, x2, o in itertools.product(range(x_n), range(a_n), range(x_n), range(o_n)):
+            post, _ = momdp_belief_update(m, x, jnp.asarray(b), a, x2, o)
+            assert float(post.sum()) == pytest.approx(1.0, abs=1e-5), (x, a, x2, o)
+
+
+# ----------------------------------------------------------------------------------------------
+# MHT legality: an action is allowed only if it is legal under *every* hypothesis
+
+def test_mht_mask_requires_legality_under_all_hypotheses():
+    """Bug: `any` instead of `all` lets a hypothesis near the route's end leave it."""
+    from avr.vpr import mht
+    L, G = 225, 8
+    costs = mht.paper_action_costs(5.0, 15.0)
+    rng = np.random.default_rng(1)
+    # vectors for every MOMDP action (a1..a6 and two answers a7_c) at every grid point
+    act = np.tile(np.arange(8, dtype=np.int32), G + 1)
+    al = AlphaVectors(values=rng.normal(size=(act.size, 2)).astype(np.float32), action=act,
+                      x=np.repeat(np.arange(G + 1, dtype=np.int32), 8))
+    for positions in ([0.0, 150.0], [200.0, 20.0, 100.0], [10.0, 10.0], [224.0, 0.0]):
+        pos = jnp.asarray(positions)
+        each = np.stack([np.asarray(mht.legal_paper_actions(jnp.float32(p), L)) for p in positions])
+        _, votes, mask = mht.hypotheses_step(al, pos, jnp.full((len(positions), 2), 0.5), costs,
+                                             route_length=L, cells=G, num_actions=8)
+        np.testing.assert_array_equal(np.asarray(mask), each.all(0))
+        # every hypothesis' vote is legal under every hypothesis
+        assert each.all(0)[np.asarray(votes)].all()
+    # by hand, hypotheses at 0 and 150 frames: a1 (+112.5) leaves the route from 150, a2, a4 and
+    # a6 (backwards) leave it from 0; a3 (+56.25), a5 (+28.1) and a7 are safe under both
+    _, _, mask = mht.hypotheses_step(al, jnp.asarray([0.0, 150.0]), jnp.full((2, 2), 0.5), costs,
+                                     route_length=L, cells=G, num_actions=8)
+    assert np.asarray(mask).tolist() == [False, False, True, False, True, False, True]
+
+
+# ----------------------------------------------------------------------------------------------
+# AOR task: the move cost is move_cost[x, v'] (from x to v'), not its transpose
+
+def test_aor_asymmetric_move_cost_orientation():
+    """Bug: move_cost used untransposed; every earlier test used a symmetric matrix."""
+    from avr.aor import task
+    rng = np.random.default_rng(2)
+    v, h = 4, 3
+    move = rng.uniform(0, 5, size=(v, v))                       # move[x, v']: from x to v'
+    assert not np.allclose(move, move.T)
+    view = rng.uniform(0, 1, size=v)
+    decision = 7.0 * (1 - np.eye(h))
+    model = task.build_momdp(np.full((v, h, 2), 0.5), move, view, decision, 0.9)
+    r = np.asarray(model.reward, np.float64)                    # [A, X, Y]
+    for x in range(v):
+        for dest in range(v):
+            np.testing.assert_allclose(r[dest, x], -(move[x, dest] + view[dest]), rtol=1e-6)
+    # and the NVP scan cost from x to v' is a distance (symmetric) plus the measurement
+    pos = rng.normal(size=(v, 3))
+    scan = task.nvp_scan_cost(pos, np.zeros(3), 1.0)
+    np.testing.assert_allclose(np.diag(scan), 1.0, atol=1e-6)
+
+
+def test_aor_build_momdp_rejects_mis_shaped_costs():
+    from avr.aor import task
+    from avr.pomdp.model import ModelError
+    with pytest.raises(ModelError, match="move_cost"):
+        task.build_momdp(np.full((3, 2, 2), 0.5), np.zeros((3, 2)), np.zeros(3), np.zeros((2, 2)),
+                         0.9)
+    with pytest.raises(ModelError, match="decision"):
+        task.build_momdp(np.full((3, 2, 2), 0.5), np.zeros((3, 3)), np.zeros(3), np.zeros((2, 3)),
+                         0.9)
+
+
+# ----------------------------------------------------------------------------------------------
+# Manipulability floor: J_M = 1 / max(man, floor) stays finite at a singularity
+
+@pytest.mark.parametrize("xp", [np, jnp])
+def test_manipulability_floor_keeps_j_m_finite(xp):
+    """Bug: dropping the floor gives J_M = inf at an exact singularity (man = 0)."""
+    from avr.robot.arm import ArmTerms, cost_terms_from
+    man = xp.asarray([0.0, 1e-12, 0.5, 2.0])
+    grav = xp.asarray(np.arange(28, dtype=np.float64).reshape(4, 7))
+    terms = ArmTerms(gravity=grav, jacobian=None, manipulability=man, site_pos=None, site_rot=None)
+    j_m, j_e = cost_terms_from(terms)
+    j_m = np.asarray(j_m, np.float64)
+    assert np.isfinite(j_m).all()
+    np.testing.assert_allclose(j_m, [1e9, 1e9, 2.0, 0.5], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(j_e), (np.arange(28.0).reshape(4, 7) ** 2).sum(-1),
+                               rtol=1e-6)
+    j_m, _ = cost_terms_from(terms, man_floor=1e-3)
+    np.testing.assert_allclose(np.asarray(j_m, np.float64), [1e3, 1e3, 2.0, 0.5], rtol=1e-6)
+
+
+# ----------------------------------------------------------------------------------------------
+# Solver point capping keeps, at every start node, the point that sets the sawtooth there
+
+def test_point_capping_never_raises_the_upper_bound_at_b0(monkeypatch):
+    """Bug: capping the upper-bound points to the newest per owner without keeping the point
+    that sets the bound at b0 makes the bound at b0 rise between rounds (Tiger: by ~15 within
+    150 rounds at 2 points per owner). The cap is forced tiny so that capping runs every round,
+    and the test checks that the keep-the-b0-point branch is actually exercised."""
+    import avr.pomdp.solver as solver_mod
+    from avr.pomdp.solver import SolverConfig, solve
+    from avr.problems import tiger
+
+    original = solver_mod._newest_points
+    extra = []
+
+    def counted(pts, cap, starts=None, corner=None):
+        kept = original(pts, cap, starts, corner)
+        extra.append(len(kept[1]) - len(original(pts, cap)[1]))   # points kept only for b0
+        return kept
+
+    monkeypatch.setattr(solver_mod, "_newest_points", counted)
+    config = SolverConfig(owner_points=2, owner_points_min=1, prune_min=4, prune_growth=1.1,
+                          trials=2, depth=8)
+    records = []
+
+    class Enough(Exception):
+        pass
+
+    def progress(rec):
+        records.append(rec)
+        if len(records) > 150:
+            raise Enough
+
+    with pytest.raises(Enough):
+        solve(tiger(), config, timeout=600, precision=1e-9, progress=progress)
+    ups = np.array([r["upper"] for r in records])
+    lows = np.array([r["lower"] for r in records])
+    assert np.all(np.diff(ups) <= 1e-5 * np.abs(ups).max()), np.diff(ups).max()
+    assert sum(extra) > 0, "capping never had to keep a point for b0: the case is not reached"
+    assert np.all(np.diff(lows) >= -1e-5 * np.abs(lows).max())
+    assert lows[-1] == pytest.approx(19.3716, abs=0.01) and np.all(ups >= 19.371 - 1e-3)
