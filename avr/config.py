@@ -491,7 +491,7 @@ class AOREval(Frozen):
     overview_azimuths_deg: Tuple[float, ...] = (180.0, 60.0, 300.0)
     overview_elevation_deg: float = 65.0
     overview_radius: float = Field(default=0.9, gt=0)
-    plan_grid_m: float = Field(default=0.05, gt=0)
+    plan_grid_m: float = Field(default=0.1, gt=0)
     distractors: Tuple[Tuple[Union[str, float], ...], ...] = ()
 
 

@@ -223,7 +223,7 @@ def test_two_process_distributed_run(tmp_path):
          "--no-progress", "--json", "--coordinator", f"localhost:{port}", "--num-processes", "2",
          "--process-id", str(i)], env=_env(), cwd=REPO, stdout=subprocess.PIPE,
         stderr=subprocess.PIPE, text=True) for i in range(2)]
-    outs = [p.communicate(timeout=300) for p in procs]
+    outs = [p.communicate(timeout=900) for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs[0][1][-2000:] + outs[1][1][-2000:]
     summary = json.loads(outs[0][0].strip().splitlines()[-1])
     assert summary["devices"]["process_count"] == 2 and summary["devices"]["devices"] == 2

@@ -56,14 +56,19 @@ def main(argv=None) -> int:
     batched = ChunkRunner(prepared, exp.vmapped, len(ids))
     single = ChunkRunner(prepared, exp.vmapped, 1)
     one = lambda j: single({k: stacked[k][j:j + 1] for k in exp.vmapped}, seeds[j:j + 1])
+    log = lambda msg: print(f"[bench {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr,
+                            flush=True)
     t0 = time.perf_counter()
     out_b = batched(stacked, seeds)
     compile_b = time.perf_counter() - t0
+    log(f"batched first call (compile included) {compile_b:.1f} s")
     t0 = time.perf_counter()
     one(0)
     compile_s = time.perf_counter() - t0
+    log(f"single first call (compile included) {compile_s:.1f} s")
 
     t_b = _best(lambda: batched(stacked, seeds), args.repeats)
+    log(f"batched {t_b:.2f} s for {len(ids)} runs")
     seq = []
 
     def sequential():
@@ -72,6 +77,7 @@ def main(argv=None) -> int:
             seq.append(one(j))
         return [0]
     t_s = _best(sequential, args.repeats)
+    log(f"one after another {t_s:.2f} s")
     diff = max(float(np.max(np.abs(np.asarray(out_b[k], np.float64)
                                    - np.array([float(r[k][0]) for r in seq]))))
                for k in out_b)

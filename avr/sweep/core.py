@@ -338,6 +338,17 @@ def finished_chunks(plan: Plan, out: Path, manifest: Optional[dict]) -> Dict[str
     return done
 
 
+BARRIER_TIMEOUT_MS = 60 * 60 * 1000
+
+
+def _barrier(name: str) -> None:
+    """All processes of the jax.distributed runtime wait here (its coordination service)."""
+    from jax._src import distributed
+    client = distributed.global_state.client
+    if client is not None:
+        client.wait_at_barrier(name, BARRIER_TIMEOUT_MS)
+
+
 def _log(msg: str) -> None:
     print(f"[sweep {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
@@ -405,6 +416,9 @@ def run_sweep(plan: Plan, out, *, resume: bool = False, progress: bool = True,
                                                   for k in names], axis=1)
         if procs > 1:
             from jax.experimental import multihost_utils
+            # Meet first with no deadline to speak of: the CPU (gloo) collective gives its peers
+            # only seconds to arrive, and the processes' compile times differ by more.
+            _barrier(f"avr-sweep-{plan.plan_hash}-{start}")
             gathered = np.asarray(multihost_utils.process_allgather(local))   # [P, chunk, K]
         else:
             gathered = local[None]

@@ -15,6 +15,10 @@ import numpy as np
 
 def _num(v: str):
     try:
+        return int(v)
+    except ValueError:
+        pass
+    try:
         return float(v)
     except ValueError:
         return v
@@ -26,7 +30,7 @@ def marginals(rows: List[dict], axis: str, metric: str):
     for r in rows:
         groups.setdefault(_num(r[axis]), []).append(float(r[metric]))
     out = []
-    for v in sorted(groups, key=lambda x: (isinstance(x, str), x)):
+    for v in sorted(groups, key=lambda x: (isinstance(x, str), str(x)) if isinstance(x, str) else (False, x)):
         xs = np.asarray(groups[v])
         sem = float(xs.std(ddof=1) / np.sqrt(len(xs))) if len(xs) > 1 else 0.0
         out.append((v, float(xs.mean()), sem, len(xs)))
@@ -77,7 +81,7 @@ def _plots(rows, axes, metrics, folder: Path) -> None:
         for ax, axis in zip(axs[0], axes):
             pts = marginals(rows, axis, metric)
             xs = [p[0] for p in pts]
-            numeric = all(isinstance(x, float) for x in xs)
+            numeric = all(isinstance(x, (int, float)) for x in xs)
             pos = xs if numeric else list(range(len(xs)))
             ax.errorbar(pos, [p[1] for p in pts], yerr=[p[2] for p in pts], marker="o", ms=3,
                         capsize=2)
