@@ -111,8 +111,8 @@ def test_compact_export_keeps_the_policy_value():
     """Tiger: SARSOP writes 5 vectors. The compacted export is within a small factor of that,
     keeps the bound at b0, and its greedy policy simulates to the value of the full set."""
     model = tiger()
-    full = S.solve(model, S.SolverConfig(compact_export=False), timeout=60, precision=1e-2)
-    small = S.solve(model, timeout=60, precision=1e-2)
+    full = S.solve(model, timeout=60, precision=1e-2)
+    small = S.solve(model, S.SolverConfig(compact_export=True), timeout=60, precision=1e-2)
     assert small.num_alpha <= 20 < full.num_alpha
     b0 = np.asarray(model.initial_belief)
     assert np.isclose((np.asarray(small.alphas.values) @ b0).max(), small.lower, atol=1e-4)

@@ -105,8 +105,10 @@ class SolverConfig:
     # Setup (blind and upper bound iterations) may use this share of the timeout; past it the
     # iterations stop early (every iterate is a valid bound).
     setup_share: float = 0.5
-    # Exported policies keep only the vectors best at some stored witness belief.
-    compact_export: bool = True
+    # Exported policies keep only the vectors best at some stored witness belief (Tiger: 5
+    # vectors instead of 1,132). Off by default: on RockSample_7_8.pomdp (unconverged, under
+    # load) the compacted greedy policy simulated to 11.6 against a lower bound of 16.3.
+    compact_export: bool = False
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
