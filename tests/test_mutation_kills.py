@@ -178,3 +178,48 @@ def test_point_capping_never_raises_the_upper_bound_at_b0(monkeypatch):
     assert sum(extra) > 0, "capping never had to keep a point for b0: the case is not reached"
     assert np.all(np.diff(lows) >= -1e-5 * np.abs(lows).max())
     assert lows[-1] == pytest.approx(19.3716, abs=0.01) and np.all(ups >= 19.371 - 1e-3)
+
+
+# ----------------------------------------------------------------------------------------------
+# Survivors of the mutation run in avr/vpr/mht.py (docs/bench/mutation_mht.txt)
+
+def test_vote_one_vote_beats_any_rank():
+    """Survivor `counts * (7 + 1) - rank` -> `counts * (7 - 1) - rank`: one vote must beat the
+    best-ranked action with no vote even across the whole rank range (0 vs 6). With costs
+    increasing in the action index, rank = index, so a tie would go to the lower index."""
+    from avr.vpr import mht
+    costs = jnp.arange(7, dtype=jnp.float32)                   # rank = index
+    assert np.asarray(mht.tie_rank(costs)).tolist() == list(range(7))
+    for winner in range(7):
+        got = mht.vote(jnp.asarray([winner]), jnp.ones(1), costs)
+        assert int(got) == winner
+    # two votes against one, ranks 6 and 0
+    got = mht.vote(jnp.asarray([6, 6, 0]), jnp.ones(3), costs)
+    assert int(got) == 6
+
+
+def test_hypotheses_step_reads_the_step_capped_owners():
+    """Survivor `(cells + 1) * min(t, T)` -> `(cells + 2) * ...`: with a step-capped MOMDP the
+    vectors of grid point g after t moves are owned by x = g + (G + 1) min(t, T)."""
+    from avr.vpr import mht
+    L, G, T = 225, 8, 3
+    costs = mht.paper_action_costs(5.0, 15.0)
+    # one vector per (layer t, grid point g); in layer 1, g = 2 -> a5, g = 3 -> a3, g = 4 -> a1,
+    # every other vector a6, so reading the owner of another layer or grid point changes votes
+    special = {(1, 2): 4, (1, 3): 2, (1, 4): 0}
+    owners, actions = [], []
+    for t in range(T + 1):
+        for g in range(G + 1):
+            owners.append(g + (G + 1) * t)
+            actions.append(special.get((t, g), 5))
+    n = len(owners)
+    al = AlphaVectors(values=np.ones((n, 2), np.float32), action=np.asarray(actions, np.int32),
+                      x=np.asarray(owners, np.int32))
+    pos = jnp.asarray([28.125 * 2, 28.125 * 3])                # grid points 2 and 3
+    _, votes, _ = mht.hypotheses_step(al, pos, jnp.full((2, 2), 0.5), costs, route_length=L,
+                                      cells=G, num_actions=8, moves_made=1, horizon=T)
+    assert np.asarray(votes).tolist() == [4, 2]
+    for moves in (0, 2, 5):                                    # other layers (5 is capped at T)
+        _, votes, _ = mht.hypotheses_step(al, pos, jnp.full((2, 2), 0.5), costs, route_length=L,
+                                          cells=G, num_actions=8, moves_made=moves, horizon=T)
+        assert np.asarray(votes).tolist() == [5, 5], moves
