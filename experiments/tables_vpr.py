@@ -129,6 +129,7 @@ def table_meta(s: dict) -> str:
     c = m["classifier"]
     return (f"commit `{m['commit']}`, {m['date']}, config `{m['config']}`"
             + (f" with `{' '.join('--set ' + o for o in m['overrides'])}`" if m["overrides"] else "")
+            + (f", PDVs reused from `{m['reuse_pdv']}`" if m.get("reuse_pdv") else "")
             + f"; {m['eval_seeds']} evaluation seeds; gamma = {m['discount']}, step cap {m['horizon'] or 'none'}, "
               f"grid refine {m['refine']} ({8 * m['refine']} cells), obs `{m['obs_kind']}`; CNN {c['arch']} "
               f"width {c['width']}, dense {c['dense']}, {c['input_size']} px, {c['epochs']} epochs; "

@@ -298,7 +298,8 @@ def build_planner(cfg: Config, image_obs: np.ndarray, costs: Costs, timeout: flo
     from avr.vpr.task import Grid, build_momdp
     grid = Grid(cfg.scene.route_length, cfg.task.refine)
     model = build_momdp(grid, image_obs, costs, cfg.task.discount, horizon=cfg.task.horizon)
-    shape = (model.num_actions, model.num_x, model.num_y, model.num_observations)
+    # The solver compiles per shape and per discount (its trial depth follows from the discount).
+    shape = (model.num_actions, model.num_x, model.num_y, model.num_observations, float(cfg.task.discount))
     if shape not in _WARM:
         # The solver stops at its deadline even while compiling (trivial bounds if nothing
         # compiled in time), and keeps compiled rounds across solves: a throw-away solve with the
