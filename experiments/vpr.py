@@ -586,6 +586,8 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.yaml").write_text(Path(args.config).read_text())
     t_start = time.perf_counter()
+    commit_at_start = _git_commit()     # the code this run loaded (HEAD may move while it runs)
+    started = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     table, details, image_obs_by_ws, pdv_test_by_ws = {}, {}, {}, {}
     workspaces, prep_by_ws, results_by_ws, per_test = {}, {}, {}, {}
     samples = None
@@ -639,7 +641,8 @@ def main(argv=None) -> int:
         if ws == cfg.workspaces[0] and cfg.plot_episodes > 0:
             plot_beliefs(traces, routes, starts, out / "vpr_beliefs.png", cfg.plot_episodes,
                          cfg.scene.route_length)
-    summary = dict(meta=dict(config=str(args.config), overrides=list(args.set), commit=_git_commit(),
+    summary = dict(meta=dict(config=str(args.config), overrides=list(args.set), commit=commit_at_start,
+                             started=started,
                              reuse_pdv=args.reuse_pdv,
                              eval_seeds=cfg.eval.seeds, discount=cfg.task.discount,
                              horizon=cfg.task.horizon, refine=cfg.task.refine, obs_kind=cfg.obs.kind,
