@@ -223,3 +223,51 @@ def test_hypotheses_step_reads_the_step_capped_owners():
         _, votes, _ = mht.hypotheses_step(al, pos, jnp.full((2, 2), 0.5), costs, route_length=L,
                                           cells=G, num_actions=8, moves_made=moves, horizon=T)
         assert np.asarray(votes).tolist() == [5, 5], moves
+
+
+# ----------------------------------------------------------------------------------------------
+# Survivors of the mutation run in avr/pomdp/model.py (docs/bench/mutation_pomdp_model.txt)
+
+def _bad_row_momdp(**over):
+    args = dict(next_x=np.zeros((1, 2, 2, 1)), next_y=np.zeros((1, 2, 2, 1)),
+                next_prob=np.ones((1, 2, 2, 1)), observation=np.ones((1, 2, 2, 1)),
+                reward=np.zeros((1, 2, 2)), initial_x=np.array([1.0, 0.0]),
+                initial_y=np.full(2, 0.5), discount=0.9)
+    args.update(over)
+    return make_momdp(**args)
+
+
+def test_model_error_fields_name_array_index_and_axes():
+    """Survivors `self.axes = None` and `array="XXnext_xXX"`: readers map these fields to file
+    lines, so they must say which array, which entry and which axes."""
+    from avr.pomdp.model import ModelError
+    with pytest.raises(ModelError) as err:
+        _bad_row_momdp(next_prob=np.full((1, 2, 2, 1), 0.5))
+    e = err.value
+    assert (e.array, e.index, e.axes, e.value) == ("transition", (0, 0, 0), ("action", "x", "y"),
+                                                   0.5)
+    assert e.with_source("f.pomdpx").axes == ("action", "x", "y")
+    with pytest.raises(ModelError) as err:
+        _bad_row_momdp(next_x=np.zeros((1, 2, 2, 2)))
+    assert err.value.array == "next_x" and err.value.index is None and err.value.axes == ()
+    with pytest.raises(ModelError) as err:
+        make_pomdp(np.full((1, 2, 2), 0.5), np.ones((1, 2, 1)), np.array([[0.0, np.inf]]), 0.9)
+    e = err.value
+    assert (e.array, e.index, e.axes) == ("reward", (0, 0, 1), ("action", None, "state"))
+    assert e.source == "model" and str(e).startswith("model: reward: entry at action=0, state=1")
+
+
+def test_names_are_static_metadata_and_sizes_are_properties():
+    """Survivors `x_names: tuple = None` (names become pytree leaves: strings under jit) and a
+    dropped `@property` on a size (m.num_observations a method)."""
+    import jax
+    m = _bad_row_momdp()
+    m = m.replace(x_names=("a", "b"), y_names=("u", "v"))
+    leaves = jax.tree_util.tree_leaves(m)
+    assert all(hasattr(v, "shape") for v in leaves) and len(leaves) >= 7
+    assert float(jax.jit(lambda mm: mm.reward.sum())(m)) == 0.0
+    assert (m.num_actions, m.num_x, m.num_y, m.num_successors, m.num_observations,
+            m.num_states) == (1, 2, 2, 1, 1, 4)
+    p = make_pomdp(np.full((2, 3, 3), 1 / 3), np.full((2, 3, 2), 0.5), np.zeros((2, 3)), 0.9)
+    assert (p.num_actions, p.num_states, p.num_successors, p.num_observations) == (2, 3, 3, 2)
+    assert all(isinstance(v, int) for v in (p.num_states, m.num_observations, m.num_successors))
