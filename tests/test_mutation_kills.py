@@ -271,3 +271,49 @@ def test_names_are_static_metadata_and_sizes_are_properties():
     p = make_pomdp(np.full((2, 3, 3), 1 / 3), np.full((2, 3, 2), 0.5), np.zeros((2, 3)), 0.9)
     assert (p.num_actions, p.num_states, p.num_successors, p.num_observations) == (2, 3, 3, 2)
     assert all(isinstance(v, int) for v in (p.num_states, m.num_observations, m.num_successors))
+
+
+# ----------------------------------------------------------------------------------------------
+# Survivors of the mutation run in avr/pomdp/io/cassandra.py
+
+TIGER_TEXT = """discount: 0.95
+values: reward
+states: tiger-left tiger-right
+actions: listen open-left open-right
+observations: obs-left obs-right
+T:listen
+identity
+T:open-left
+uniform
+T:open-right
+uniform
+O:listen
+0.85 0.15
+0.15 0.85
+O:open-left
+uniform
+O:open-right
+uniform
+R:listen : * : * : * -1
+R:open-left : tiger-left : * : * -100
+R:open-left : tiger-right : * : * 10
+R:open-right : tiger-left : * : * 10
+R:open-right : tiger-right : * : * -100
+"""
+
+
+def test_comment_on_a_last_line_without_newline(tmp_path):
+    """Survivor `stop < newlines.size` -> `<=`: a '#' comment on the last line of a file that
+    does not end in a newline runs to the end of the file (it was left in, and its words parsed)."""
+    from avr.pomdp.io import read_pomdp
+    from avr.problems import tiger
+    path = tmp_path / "t.pomdp"
+    path.write_text(TIGER_TEXT + "# T: listen : 0 : 1 0.5  (a comment, not a statement)")
+    from avr.pomdp.model import dense_transition
+    m = read_pomdp(path)
+    ref = tiger()
+    np.testing.assert_allclose(dense_transition(m), dense_transition(ref))
+    for key in ("observation", "reward", "initial_belief"):
+        np.testing.assert_allclose(np.asarray(getattr(m, key)), np.asarray(getattr(ref, key)))
+    path.write_text("# only a comment line, then the file\n" + TIGER_TEXT.rstrip("\n") + " # end")
+    np.testing.assert_allclose(np.asarray(read_pomdp(path).reward), np.asarray(ref.reward))
