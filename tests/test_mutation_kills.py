@@ -317,3 +317,20 @@ def test_comment_on_a_last_line_without_newline(tmp_path):
         np.testing.assert_allclose(np.asarray(getattr(m, key)), np.asarray(getattr(ref, key)))
     path.write_text("# only a comment line, then the file\n" + TIGER_TEXT.rstrip("\n") + " # end")
     np.testing.assert_allclose(np.asarray(read_pomdp(path).reward), np.asarray(ref.reward))
+
+
+def test_too_large_wildcard_transition_block_is_a_one_line_error(tmp_path, monkeypatch):
+    """Survivor: the message of the 'T block too large' error (a path needing 40 M non-zeros,
+    reached here by lowering the limit) must say what is wrong and where."""
+    import avr.pomdp.io.cassandra as cassandra
+    from avr.pomdp.io import ParseError, read_pomdp
+    monkeypatch.setattr(cassandra, "_MAX_NONZEROS", 3)
+    text = TIGER_TEXT.replace("T:open-left\nuniform\n", "T: open-left : * : * 0.5\n")
+    path = tmp_path / "big.pomdp"
+    path.write_text(text)
+    with pytest.raises(ParseError) as err:
+        read_pomdp(path)
+    line = text.splitlines().index("T: open-left : * : * 0.5") + 1
+    assert str(err.value).startswith(
+        f"{path}:{line}: T block of 4 non-zeros is too large for a sparse model")
+    assert "\n" not in str(err.value)
