@@ -133,9 +133,11 @@ def test_rows_hold_what_was_solved_and_bracket_tigers_value(tmp_path):
 def test_resume_after_kill_redoes_nothing_finished(tmp_path):
     """A sweep killed by SIGKILL after some chunks, then --resume, gives exactly the rows of an
     uninterrupted run, and the chunks finished before the kill were not recomputed."""
-    from avr.sweep import load_spec, make_plan, run_sweep
     path = _spec(tmp_path)
-    run_sweep(make_plan(*load_spec(path)), tmp_path / "ref", progress=False)   # in-process
+    # The reference runs in a process of its own too: the batched solver's floats may differ in
+    # the last bits between a fresh process and this test process (warm caches, other shapes).
+    ref = _avr(path, "--out", tmp_path / "ref")
+    assert ref.returncode == 0, ref.stderr
     out = tmp_path / "killed"
     proc = subprocess.Popen([sys.executable, "-m", "avr.cli", "sweep", str(path), "--out",
                              str(out), "--no-progress"], env=_env(AVR_SWEEP_CHUNK_DELAY="3"),
