@@ -334,3 +334,32 @@ def test_too_large_wildcard_transition_block_is_a_one_line_error(tmp_path, monke
     assert str(err.value).startswith(
         f"{path}:{line}: T block of 4 non-zeros is too large for a sparse model")
     assert "\n" not in str(err.value)
+
+
+# ----------------------------------------------------------------------------------------------
+# Survivors of the mutation run in avr/pomdp/io/policy_xml.py
+
+POLICY = """<?xml version="1.0" encoding="ISO-8859-1"?>
+<Policy version="0.1" type="value" model="m" xmlns:xsi="http://www.w3.org/2001/XMLSchema-instance">
+<AlphaVector vectorLength="2" numObsValue="1" numVectors="2">
+<Vector action="0" obsValue="0">1.5 2.5 </Vector>
+<Vector action="1" obsValue="0">3 -4 </Vector>
+</AlphaVector> </Policy>
+"""
+
+
+def test_policy_reader_errors_name_the_element(tmp_path):
+    """Survivors: the messages for an unexpected element and an obsValue past numObsValue."""
+    from avr.pomdp.io import ParseError, read_policy
+    ok = tmp_path / "ok.policy"
+    ok.write_text(POLICY)
+    np.testing.assert_allclose(read_policy(ok).values, [[1.5, 2.5], [3, -4]])
+    bad = tmp_path / "tag.policy"
+    bad.write_text(POLICY.replace('<Vector action="1" obsValue="0">3 -4 </Vector>',
+                                  "<Vektor>3 -4</Vektor>"))
+    with pytest.raises(ParseError, match=r"tag\.policy:5: unexpected <Vektor> in <AlphaVector>"):
+        read_policy(bad)
+    bad = tmp_path / "x.policy"
+    bad.write_text(POLICY.replace('action="1" obsValue="0"', 'action="1" obsValue="3"'))
+    with pytest.raises(ParseError, match=r"x\.policy:5: obsValue=3 but numObsValue=1"):
+        read_policy(bad)
