@@ -363,3 +363,21 @@ def test_policy_reader_errors_name_the_element(tmp_path):
     bad.write_text(POLICY.replace('action="1" obsValue="0"', 'action="1" obsValue="3"'))
     with pytest.raises(ParseError, match=r"x\.policy:5: obsValue=3 but numObsValue=1"):
         read_policy(bad)
+
+
+def test_sparse_entry_past_vector_length_and_quoted_model_name(tmp_path):
+    """Survivors: the message for a <SparseVector> entry past vectorLength, and the writer's
+    escaping of '"' in the model name (the file must stay well-formed XML)."""
+    from avr.pomdp.io import ParseError, read_policy, write_policy
+    bad = tmp_path / "s.policy"
+    bad.write_text(POLICY.replace('<Vector action="1" obsValue="0">3 -4 </Vector>',
+                                  '<SparseVector action="1" obsValue="0"><Entry>2 1.0</Entry>'
+                                  '</SparseVector>'))
+    with pytest.raises(ParseError, match=r"s\.policy:5: entry index 2 >= vectorLength 2"):
+        read_policy(bad)
+    al = AlphaVectors(values=np.array([[1.0, 2.0]], np.float32), action=np.zeros(1, np.int32),
+                      x=np.zeros(1, np.int32))
+    out = tmp_path / "q.policy"
+    write_policy(al, out, model_name='a "quoted" & <odd> name')
+    assert '&quot;quoted&quot; &amp; &lt;odd>' in out.read_text()
+    np.testing.assert_allclose(read_policy(out).values, al.values)
