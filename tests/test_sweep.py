@@ -28,6 +28,8 @@ TINY = dict(name="tiny", experiment="solver",
 # float32 arithmetic in vmapped batches of different sizes (4 devices: 1 run each instead of
 # 2) may round differently; metrics are sums of a few hundred float32 terms.
 SHARD_RTOL = 1e-5
+# Resumed vs uninterrupted run in another process: see test_resume_after_kill_redoes_nothing_finished.
+RESUME_RTOL = 1e-3
 
 
 def _spec(tmp_path, **changes):
@@ -161,7 +163,15 @@ def test_resume_after_kill_redoes_nothing_finished(tmp_path):
     for c in before:
         assert after[c] == before[c]
         assert (out / "chunks" / f"{c}.csv").stat().st_mtime_ns == stamps[c]
-    assert (out / "results.csv").read_text() == (tmp_path / "ref" / "results.csv").read_text()
+    # Rows of the recomputed chunks equal the reference's up to RESUME_RTOL: the batched
+    # solver's bound setup is bounded by wall-clock deadlines, so its upper bound can differ in
+    # the 4th digit between processes (seen: 19.3739 vs 19.3718 for Tiger). The kept chunks are
+    # byte-identical (checked above through their files).
+    got, ref_rows = _rows(out / "results.csv"), _rows(tmp_path / "ref" / "results.csv")
+    assert [r["run_id"] for r in got] == [r["run_id"] for r in ref_rows]
+    for a, b in zip(got, ref_rows):
+        for k in a:
+            assert float(a[k]) == pytest.approx(float(b[k]), rel=RESUME_RTOL, abs=1e-6), k
     # without --resume an existing sweep folder is refused; a changed spec is refused on resume
     again = _avr(path, "--out", out)
     assert again.returncode == 2 and "pass --resume" in again.stderr
