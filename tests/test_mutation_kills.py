@@ -112,9 +112,25 @@ def test_aor_build_momdp_rejects_mis_shaped_costs():
     with pytest.raises(ModelError, match="move_cost"):
         task.build_momdp(np.full((3, 2, 2), 0.5), np.zeros((3, 2)), np.zeros(3), np.zeros((2, 2)),
                          0.9)
-    with pytest.raises(ModelError, match="decision"):
+    with pytest.raises(ModelError, match=r"^decision must be \[G, H=2\], got \(2, 3\)$"):
         task.build_momdp(np.full((3, 2, 2), 0.5), np.zeros((3, 3)), np.zeros(3), np.zeros((2, 3)),
                          0.9)
+    # K(r_hat, r) <= pi * orientation_weight must stay below the wrong-class cost
+    with pytest.raises(ModelError, match=r"as the paper requires K\(r_hat, r\) < K\*$"):
+        task.decision_cost([0, 0], [0.0, 1.0], [2 * np.pi], wrong_class_cost=3.0)
+
+
+def test_aor_decisions_observe_the_first_symbol():
+    """Survivor `observation[v:, :, :, 0]` -> `[..., 1]`: decide actions observe symbol 0 (the
+    'nothing' convention), and move actions the scan at v'."""
+    from avr.aor import task
+    rng = np.random.default_rng(3)
+    obs = rng.dirichlet(np.ones(3), size=(2, 2))                 # [V, H, O]
+    model = task.build_momdp(obs, np.zeros((2, 2)), np.zeros(2), 5.0 * (1 - np.eye(2)), 0.9)
+    z = np.asarray(model.observation, np.float64)               # [A, X, Y, O]
+    np.testing.assert_array_equal(z[2:, :, :, 0], 1.0)
+    np.testing.assert_array_equal(z[2:, :, :, 1:], 0.0)
+    np.testing.assert_allclose(z[:2, 0], obs, rtol=1e-6)
 
 
 # ----------------------------------------------------------------------------------------------
