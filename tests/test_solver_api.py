@@ -108,18 +108,83 @@ def _greedy_return(model, alphas, episodes=4000, horizon=120, seed=0):
 
 
 def test_compact_export_keeps_the_policy_value():
-    """Tiger: SARSOP writes 5 vectors. The compacted export is within a small factor of that,
-    keeps the bound at b0, and its greedy policy simulates to the value of the full set."""
+    """Tiger: SARSOP writes 5 vectors. The compacted export (witness vectors closed under their
+    children) is within 5x of that, keeps the bound at b0, and its greedy policy simulates to
+    the value of the full set and to the lower bound (`simulate`, 20,000 episodes)."""
+    from avr.pomdp.simulate import simulate
     model = tiger()
-    full = S.solve(model, timeout=60, precision=1e-2)
+    full = S.solve(model, S.SolverConfig(compact_export=False), timeout=60, precision=1e-2)
     small = S.solve(model, S.SolverConfig(compact_export=True), timeout=60, precision=1e-2)
-    assert small.num_alpha <= 20 < full.num_alpha
+    assert small.num_alpha <= 25 < full.num_alpha
     b0 = np.asarray(model.initial_belief)
     assert np.isclose((np.asarray(small.alphas.values) @ b0).max(), small.lower, atol=1e-4)
     v_full, ci_full = _greedy_return(model, full.alphas)
     v_small, ci_small = _greedy_return(model, small.alphas)   # same seed: same random numbers
     assert abs(v_full - v_small) <= ci_full + ci_small
     assert abs(v_small - small.lower) <= 2 * ci_small + 0.05
+    sim = simulate(model, small.alphas, jax.random.key(5), episodes=20_000, horizon=400)
+    assert sim["ci_low"] - 0.05 <= small.lower, (sim, small.lower)   # not above the bound ...
+    assert sim["ci_high"] >= small.lower - 0.05, (sim, small.lower)  # ... and earns it
+
+
+def _random_dense(s_n=5, a_n=3, o_n=3, seed=4, discount=0.9):
+    rng = np.random.default_rng(seed)
+    t = rng.random((a_n, s_n, s_n)) ** 3
+    t /= t.sum(-1, keepdims=True)
+    z = rng.random((a_n, s_n, o_n)) ** 3
+    z /= z.sum(-1, keepdims=True)
+    r = rng.normal(size=(a_n, s_n))
+    return make_pomdp(t, z, r, discount, np.full(s_n, 1.0 / s_n)), (t, z, r, discount)
+
+
+def _check_closed_backup(vals, acts, kids, ref, rng):
+    """NumPy oracle of the closure property: every child index is a kept vector, and at random
+    beliefs b every kept vector satisfies alpha . b <= R_a . b + gamma sum_o max_G G . tau_o(b),
+    tau_o(b)(s') = sum_s b(s) T(a, s, s') O(a, s', o) (so the greedy policy earns the bound)."""
+    t, z, r, gamma = ref
+    n = len(acts)
+    assert kids.shape[0] == n and np.all((kids >= -1) & (kids < n))
+    beliefs = rng.dirichlet(np.ones(t.shape[1]) * 0.5, size=200)              # [B, S]
+    v = vals.astype(np.float64)
+    for i in range(n):
+        a = acts[i]
+        tau = np.einsum("bs,st,to->bot", beliefs, t[a], z[a])               # [B, O, S']
+        rhs = beliefs @ r[a] + gamma * np.max(tau @ v.T, -1).sum(-1)        # [B]
+        scale = 1e-4 * (1 + np.abs(v).max())
+        assert np.all(beliefs @ v[i] <= rhs + scale), (i, np.max(beliefs @ v[i] - rhs))
+
+
+def test_compaction_keeps_the_set_closed_under_children():
+    """A small random model after a few rounds: in-graph `compact` and the host export prune
+    vectors, but every kept vector's children are kept (their values unchanged under the new
+    numbering) and the one-step backup inequality holds at random beliefs."""
+    model, ref = _random_dense()
+    pm, cfg, st = _setup(model, S.SolverConfig(trials=4))
+    step = jax.jit(S.step, static_argnames="config")
+    key = jax.random.key(0)
+    for _ in range(6):
+        key, sub = jax.random.split(key)
+        st, _ = step(pm, st, sub, config=cfg)
+    n = int(st.num_lower)
+    vals0, kids0 = np.asarray(st.lower_values)[:n], np.asarray(st.lower_children)[:n]
+    assert np.any(kids0 >= 0)                                  # the backups recorded children
+    rng = np.random.default_rng(0)
+    _check_closed_backup(vals0, np.asarray(st.lower_action)[:n], kids0, ref, rng)
+
+    small = S.compact(st, cfg)
+    m = int(small.num_lower)
+    assert m < n                                                # something was pruned
+    vals, kids = np.asarray(small.lower_values)[:m], np.asarray(small.lower_children)[:m]
+    # each kept vector is an old one; its children are the old children, renumbered
+    old = np.array([np.nonzero(np.all(vals0 == v, -1))[0][0] for v in vals])
+    has = kids >= 0
+    np.testing.assert_array_equal(has, kids0[old] >= 0)
+    np.testing.assert_array_equal(vals[np.where(has, kids, 0)][has], vals0[kids0[old]][has])
+    _check_closed_backup(vals, np.asarray(small.lower_action)[:m], kids, ref, rng)
+
+    lv, _, la, lo, lc = S._export_vectors(pm, st, dataclasses.replace(cfg, compact_export=True))
+    assert len(la) < n
+    _check_closed_backup(lv, la, lc, ref, rng)
 
 
 def random_sparse(s_n, a_n=4, o_n=6, k=3, seed=0, discount=0.95):

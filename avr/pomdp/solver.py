@@ -155,6 +155,8 @@ class SolverState:
     lower_beliefs: Array    # [N, Y] belief each vector was created at (its pruning witness)
     lower_action: Array     # [N] int32 action
     lower_owner: Array      # [N] int32 owner x
+    lower_children: Array   # [N, L] int32 the vector each successor row l of the vector's action
+                            # was backed up from (-1: none needed: a blind vector, a dead row)
     num_lower: Array        # [] int32 used vectors
     lower_index: Array      # [X, N] int32 positions of the vectors owned by x ([1, 1] if X = 1)
     lower_count: Array      # [X] int32 vectors owned by x
@@ -386,10 +388,38 @@ class Backup(NamedTuple):
     q_upper: Array         # [A]
     new_vector: Array      # [Y] the backed-up vector of the best lower action
     new_action: Array      # [] int32
+    new_children: Array    # [L] int32 the vectors new_vector was backed up from (-1: dead row)
     new_lower: Array       # [] its value at the belief
     new_upper: Array       # [] max_a q_upper
     lower_here: Array      # [] the current bounds at the belief
     upper_here: Array      # []
+
+
+def _reachable_rows(pm: Prepared, x) -> Array:
+    """[A, L] bool: successor rows (a, l) of x with a positive probability from some y."""
+    if pm.dense:
+        return jnp.any(pm.dense_o > 0, axis=1)                              # [A, L]
+    parts = []
+    if pm.static_a:
+        parts.append(jnp.any(pm.pl_rows[:, x] > 0, axis=-1))                # [A_s, L]
+    if pm.other_a:
+        parts.append(jnp.any(pm.prob_live[np.asarray(pm.other_a), x] > 0, axis=(1, 2)))
+    return merge_actions(pm, parts)                                         # [A, L]
+
+
+def _blind_children(pm: Prepared, blind, keep):
+    """Children of the blind vectors, row x * A + a: the blind vector alpha_a(x) is the value of
+    repeating a, alpha_a(x) = R + gamma sum_l T O alpha_a(x'_l), so row l's child is the blind
+    vector (a, x'_l), or where that one was dropped (keep [A, X] False) the first kept one that
+    dominates it pointwise. -> [X * A, L] int32 (-1: unreachable row). Traceable."""
+    a_n, x_n, _ = blind.shape
+    ge = jnp.all(blind[None] >= blind[:, None], -1)                          # [A, A', X]: a' >= a
+    dom = jnp.argmax(ge & keep[None], axis=1)                                # [A, X]
+    dom = jnp.where(keep, jnp.arange(a_n)[:, None], dom)
+    nx = pm.live_x                                                           # [X, A, L]
+    reach = jax.vmap(lambda x: _reachable_rows(pm, x))(jnp.arange(x_n))      # [X, A, L]
+    target = nx * a_n + dom[jnp.arange(a_n)[None, :, None], nx]              # [X, A, L]
+    return jnp.where(reach, target, -1).reshape(x_n * a_n, -1).astype(jnp.int32)
 
 
 def _backup_point(pm: Prepared, st: SolverState, x: Array, belief: Array, single_x: bool,
@@ -449,6 +479,10 @@ def _backup_point(pm: Prepared, st: SolverState, x: Array, belief: Array, single
     lo_succ = jnp.where(live, lo_val.reshape(a_n, l_n), 0.0)
     lo_idx = lo_idx.reshape(a_n, l_n)
     chosen = st.lower_values[lo_idx]                                        # [A, L, Y]
+    # A row that no belief at x can reach needs no child; a row dead at this belief but live
+    # at others does (the vector uses chosen there at every belief).
+    reach = _reachable_rows(pm, x)                                          # [A, L]
+    children = jnp.where(reach & jnp.isfinite(lo_val.reshape(a_n, l_n)), lo_idx, -1)
     reward = pm.reward[:, x]                                                # [A, Y]
     if pm.dense:   # g[a, y] = R + gamma sum_y' T[a, y, y'] sum_o O[a, y', o] chosen[a, o, y']
         back = jnp.einsum("azo,aoz->az", pm.dense_o, chosen)                # [A, Y']
@@ -489,7 +523,8 @@ def _backup_point(pm: Prepared, st: SolverState, x: Array, belief: Array, single
     q_up = rb + gamma * ub_succ.sum(axis=-1)
     return Backup(successors=tau, succ_prob=psucc, succ_lower=lo_succ, succ_upper=ub_succ,
                   q_lower=q_low, q_upper=q_up, new_vector=g[a_low],
-                  new_action=a_low.astype(jnp.int32), new_lower=q_low[a_low],
+                  new_action=a_low.astype(jnp.int32),
+                  new_children=children[a_low].astype(jnp.int32), new_lower=q_low[a_low],
                   new_upper=jnp.max(q_up), lower_here=lb_here, upper_here=ub_here)
 
 
@@ -517,7 +552,7 @@ def _dedupe(x, beliefs, ok):
     return ok & ~jnp.any(same & earlier & ok[None, :], axis=1)
 
 
-def _insert_vectors(st: SolverState, vec, belief, act, owner, ok) -> SolverState:
+def _insert_vectors(st: SolverState, vec, belief, act, owner, ok, children) -> SolverState:
     n_cap, c_cap = st.lower_values.shape[0], st.lower_index.shape[1]
     if st.lower_index.shape[0] == 1:   # X = 1: the flat buffer is the owner's list
         c_cap = n_cap
@@ -531,6 +566,7 @@ def _insert_vectors(st: SolverState, vec, belief, act, owner, ok) -> SolverState
         lower_beliefs=st.lower_beliefs.at[tgt].set(belief, mode="drop"),
         lower_action=st.lower_action.at[tgt].set(act, mode="drop"),
         lower_owner=st.lower_owner.at[tgt].set(owner, mode="drop"),
+        lower_children=st.lower_children.at[tgt].set(children, mode="drop"),
         lower_index=st.lower_index.at[jnp.where(written, owner, x_rows), slot].set(pos, mode="drop"),
         lower_count=st.lower_count.at[owner].add(written.astype(jnp.int32)),
         num_lower=st.num_lower + jnp.sum(written).astype(jnp.int32),
@@ -666,7 +702,7 @@ def _round(pm: Prepared, st: SolverState, key: Array, start_p: Array, eps: Array
         # Backward phase: store the improved bounds (nothing is stored on the way down).
         ok = _dedupe(xin, bin_, vin & ~fwd)
         st = _insert_vectors(st, out.new_vector, bin_, out.new_action, xin,
-                             ok & (out.new_lower > out.lower_here + tol))
+                             ok & (out.new_lower > out.lower_here + tol), out.new_children)
         st = _insert_points(st, bin_, out.new_upper, xin, ok & (out.new_upper < out.upper_here - tol))
 
         # Forward phase: record the node and choose the successor.
@@ -790,11 +826,32 @@ def _take(a: Array, order: Array, valid: Array, cap: int) -> Array:
     return jnp.where(mask, a[order], jnp.zeros((), a.dtype))
 
 
-def _pack_lower(values, beliefs, action, owner, keep, cap: int, x_n: int) -> dict:
+def _close(keep: Array, children: Array) -> Array:
+    """In-graph: the smallest superset of keep [N] closed under children [N, L] (-1: none)."""
+    n = keep.shape[0]
+
+    def grow(c):
+        k = c[0]
+        g = k.at[jnp.where(k[:, None] & (children >= 0), children, n)].set(True, mode="drop")
+        return g, jnp.any(g != k)
+
+    return jax.lax.while_loop(lambda c: c[1], grow, (keep, jnp.asarray(True)))[0]
+
+
+def _remap_children(children: Array, keep: Array) -> Array:
+    """Children of a closed kept set renumbered to the packed positions (cumsum(keep) - 1)."""
+    new = jnp.cumsum(keep).astype(jnp.int32) - 1
+    return jnp.where(children >= 0, new[jnp.maximum(children, 0)], -1).astype(jnp.int32)
+
+
+def _pack_lower(values, beliefs, action, owner, keep, cap: int, x_n: int, children) -> dict:
+    """keep must be closed under children (`_close`), or children would dangle."""
     order, valid, count, index, counts = _pack(owner, keep, cap, x_n)
     t = lambda a: _take(a, order, valid, cap)
+    kids = jnp.where(valid[:, None], _remap_children(children, keep)[order], -1)
     return dict(lower_values=t(values), lower_beliefs=t(beliefs),
                 lower_action=t(action).astype(jnp.int32), lower_owner=t(owner).astype(jnp.int32),
+                lower_children=kids.astype(jnp.int32),
                 num_lower=count, lower_index=index, lower_count=counts)
 
 
@@ -869,8 +926,9 @@ def init(prepared: Prepared, config: SolverConfig = SolverConfig(), *, blind=Non
     values = jnp.transpose(blind, (1, 0, 2)).reshape(x_n * a_n, y_n)           # row x * A + a
     owner = jnp.repeat(jnp.arange(x_n, dtype=jnp.int32), a_n)
     action = jnp.tile(jnp.arange(a_n, dtype=jnp.int32), x_n)
+    kids = _blind_children(prepared, blind, keep)
     lower = _pack_lower(values, prepared.initial_y[owner], action, owner, keep.T.reshape(-1),
-                        n_cap, x_n)
+                        n_cap, x_n, kids)
     empty = jnp.zeros((0, y_n), jnp.float32)
     upper = _pack_upper(empty, jnp.zeros(0), jnp.zeros(0, jnp.int32), jnp.zeros(0, bool), u_cap,
                         x_n, corner)
@@ -887,7 +945,8 @@ def init(prepared: Prepared, config: SolverConfig = SolverConfig(), *, blind=Non
 def with_contents(state: SolverState, vectors, points, capacity) -> SolverState:
     """The state with these buffer contents (host arrays), packed at capacity (N, U) in the
     layout of `_pack` (NumPy: counts change every call, so jnp would recompile each time).
-    vectors = (values [n, Y], beliefs [n, Y], action [n], owner [n]); points = (beliefs [m, Y],
+    vectors = (values [n, Y], beliefs [n, Y], action [n], owner [n][, children [n, L]], children
+    -1 if left out); points = (beliefs [m, Y],
     values [m], owner [m])."""
     corner = np.asarray(state.corner)
     x_n, y_n = corner.shape
@@ -910,8 +969,12 @@ def with_contents(state: SolverState, vectors, points, capacity) -> SolverState:
         out[:len(a)] = a
         return out
 
-    lv, lb, la, lo = vectors
+    lv, lb, la, lo = vectors[:4]
     lo = np.asarray(lo, np.int32)
+    l_n = state.lower_children.shape[1]
+    lc = vectors[4] if len(vectors) > 4 else np.full((len(lo), l_n), -1, np.int32)
+    lc_full = np.full((n_cap, l_n), -1, np.int32)
+    lc_full[:len(lo)] = lc
     lidx, lcnt = table(lo, c_cap)
     pb, pv, po = points
     po = np.asarray(po, np.int32)
@@ -923,7 +986,7 @@ def with_contents(state: SolverState, vectors, points, capacity) -> SolverState:
     return state.replace(
         lower_values=j(rows(lv, n_cap, np.float32)), lower_beliefs=j(rows(lb, n_cap, np.float32)),
         lower_action=j(rows(la, n_cap, np.int32)), lower_owner=j(rows(lo, n_cap, np.int32)),
-        num_lower=j(np.int32(len(lo))), lower_index=j(lidx), lower_count=j(lcnt),
+        lower_children=j(lc_full), num_lower=j(np.int32(len(lo))), lower_index=j(lidx), lower_count=j(lcnt),
         upper_beliefs=j(pb_full), upper_values=j(rows(pv, m_cap, np.float32)), upper_corner=j(pc),
         upper_inverse=j(np.where(pb_full > 0, 1.0 / np.where(pb_full > 0, pb_full, 1.0),
                                  0.0).astype(np.float32)),
@@ -976,8 +1039,9 @@ def compact(state: SolverState, config: SolverConfig = SolverConfig()) -> Solver
     x_n = state.corner.shape[0]
     per_owner = max(config.owner_point_cap(y_n) or u_cap, 1)
     per_owner = min(per_owner, max(u_cap // (2 * max(x_n, 1)), 4))
+    keep = _close(_witness_keep(state), state.lower_children)
     lower = _pack_lower(state.lower_values, state.lower_beliefs, state.lower_action,
-                        state.lower_owner, _witness_keep(state), n_cap, x_n)
+                        state.lower_owner, keep, n_cap, x_n, state.lower_children)
     upper = _pack_upper(state.upper_beliefs, state.upper_values, state.upper_owner,
                         _newest_keep(state, per_owner), u_cap, x_n, state.corner)
     return state.replace(**lower, **upper, overflow=jnp.asarray(False))
@@ -991,20 +1055,28 @@ def export(prepared: Prepared, state: SolverState, config: SolverConfig = Solver
     With config.compact_export only those best at some stored witness belief are kept (the
     creation beliefs of all stored vectors, the upper-bound points, the start nodes and each
     owner's initial belief): the value at those beliefs is unchanged."""
+    lv, _, la, lo, _ = _export_vectors(prepared, state, config)
+    return AlphaVectors(values=lv.astype(np.float32), action=la.astype(np.int32),
+                        x=lo.astype(np.int32))
+
+
+def _export_vectors(prepared: Prepared, state: SolverState, config: SolverConfig):
+    """The host contents (values, beliefs, action, owner, children) that `export` writes."""
     vec, pts = _host_contents(state)
     if config.compact_export:
         starts = (np.asarray(state.start_x), np.asarray(state.start_beliefs))
         vec = _prune_vectors(vec, pts, starts, np.asarray(prepared.initial_y))
         vec = _drop_dominated(vec)
-    lv, _, la, lo = vec
-    return AlphaVectors(values=lv.astype(np.float32), action=la.astype(np.int32),
-                        x=lo.astype(np.int32))
+    return vec
 
 
 def _drop_dominated(vec, most: int = 4096):
-    """Per owner, drop vectors pointwise dominated by another (ties keep the first)."""
-    lv, lb, la, lo = vec
-    keep = np.ones(len(la), bool)
+    """Per owner, drop vectors pointwise dominated by another (ties keep the first). A child
+    that is dropped is replaced by the vector dominating it (its value is no lower anywhere), so
+    a set closed under children stays closed."""
+    lv, lb, la, lo, lc = vec
+    n = len(la)
+    to = np.arange(n)
     for x in np.unique(lo):
         ids = np.nonzero(lo == x)[0]
         if len(ids) < 2 or len(ids) > most:
@@ -1014,8 +1086,37 @@ def _drop_dominated(vec, most: int = 4096):
         gt = np.any(v[None, :, :] > v[:, None, :], -1)
         earlier = np.tril(np.ones((len(ids), len(ids)), bool), -1)             # j < i
         np.fill_diagonal(ge, False)
-        keep[ids[np.any(ge & (gt | earlier), axis=1)]] = False
-    return tuple(a[keep] for a in vec)
+        dom = ge & (gt | earlier)
+        gone = np.any(dom, axis=1)
+        # dominance is a strict order: some undominated vector dominates each dropped one
+        by = np.argmax(dom & ~gone[None, :], axis=1)
+        to[ids[gone]] = ids[by[gone]]
+    keep = to == np.arange(n)
+    lc = np.where(lc >= 0, to[np.maximum(lc, 0)], -1)
+    return _keep_closed((lv, lb, la, lo, lc), keep)
+
+
+def _close_host(keep: np.ndarray, children: np.ndarray) -> np.ndarray:
+    """The smallest superset of keep [n] closed under children [n, L] (-1: none)."""
+    keep = keep.copy()
+    new = keep.copy()
+    while new.any():
+        kids = children[new]
+        kids = np.unique(kids[kids >= 0])
+        new = np.zeros_like(keep)
+        new[kids[~keep[kids]]] = True
+        keep |= new
+    return keep
+
+
+def _keep_closed(vec, keep: np.ndarray):
+    """The rows of vec = (values, beliefs, action, owner, children) where keep (closed under
+    children), children renumbered to the kept positions."""
+    lc = vec[4]
+    assert not np.any((lc[keep] >= 0) & ~keep[np.maximum(lc[keep], 0)]), "children not kept"
+    new = np.cumsum(keep) - 1
+    kids = np.where(lc[keep] >= 0, new[np.maximum(lc[keep], 0)], -1).astype(np.int32)
+    return tuple(a[keep] for a in vec[:4]) + (kids,)
 
 
 def _host_contents(st: SolverState):
@@ -1024,7 +1125,7 @@ def _host_contents(st: SolverState):
     n, m = int(st.num_lower), int(st.num_upper)
     h = lambda a, k: np.asarray(a)[:k]
     vec = (h(st.lower_values, n), h(st.lower_beliefs, n), h(st.lower_action, n),
-           h(st.lower_owner, n))
+           h(st.lower_owner, n), h(st.lower_children, n))
     pts = (h(st.upper_beliefs, m), h(st.upper_values, m), h(st.upper_owner, m))
     return vec, pts
 
@@ -1037,8 +1138,10 @@ def _prune_vectors(vec, pts, starts, initial_y: np.ndarray):
     were created at, the owner's upper-bound points, the trial start nodes it owns
     (starts = (x [R], belief [R, Y])) and its initial belief initial_y[x] (for RockSample the
     rock prior at every robot cell: where trials pass before any check). Any subset of valid
-    lower-bound vectors is still a valid lower bound; each owner keeps at least one vector."""
-    lv, lb, la, lo = vec
+    lower-bound vectors is still a valid lower bound; each owner keeps at least one vector.
+    The kept set is then closed under children, so that the greedy policy of the vectors earns
+    at least their value (docs/solver.md, compact policies)."""
+    lv, lb, la, lo, lc = vec
     pb, _, po = pts
     sx, sb = starts
     keep = np.zeros(len(la), bool)
@@ -1047,7 +1150,7 @@ def _prune_vectors(vec, pts, starts, initial_y: np.ndarray):
         wit = np.concatenate([lb[ids], pb[po == x], sb[sx == x], initial_y[x][None]], 0)
         best = np.argmax(wit @ lv[ids].T, axis=1)
         keep[ids[np.unique(best)]] = True
-    return tuple(arr[keep] for arr in vec)
+    return _keep_closed(vec, _close_host(keep, lc))
 
 
 def _prune_points(pts, corner: np.ndarray, block: int = 1024):
@@ -1466,10 +1569,14 @@ def _solve(model, config: SolverConfig, key, timeout, precision, progress) -> So
             t_compile = time.perf_counter()
             sig = _signature(pm, st, sub, config)
             if sig not in _COMPILED:
-                exe = _before(deadline, lambda: _step_jit.lower(pm, st, sub, config=config).compile())
-                if exe is None:        # compiling would overrun the timeout: stop here
-                    break
-                _COMPILED[sig] = exe
+                def compile_round(sig=sig, st=st, sub=sub):
+                    # Stored when it finishes, even past the deadline (in the background), so
+                    # that the next solve of this shape and config does not compile again.
+                    exe = _step_jit.lower(pm, st, sub, config=config).compile()
+                    _COMPILED[sig] = exe
+                    return exe
+                if _before(deadline, compile_round) is None:
+                    break              # compiling would overrun the timeout: stop here
             compiled[shapes] = _COMPILED[sig]
             compile_times.append(time.perf_counter() - t_compile)
         t_round = time.perf_counter()
@@ -1522,18 +1629,25 @@ def _host_init(pm: Prepared, config: SolverConfig, blind: np.ndarray, corner: np
     """`init` on the host (NumPy, nothing to compile): the same vectors and layout."""
     a_n, x_n, y_n = blind.shape
     vals, acts, owners = [], [], []
+    kept = np.zeros((a_n, x_n), bool)
     for x in range(x_n):
         keep = _dominance_filter(blind[:, x]) if a_n <= 64 else np.ones(a_n, bool)
+        kept[:, x] = keep
         for a in np.nonzero(keep)[0]:
             vals.append(blind[a, x]); acts.append(a); owners.append(x)
     owners = np.asarray(owners, np.int32)
+    rows = kept.T.reshape(-1)                                      # row x * A + a kept
+    kids = np.asarray(_blind_children(pm, jnp.asarray(blind), jnp.asarray(kept)))[rows]
+    pos = np.cumsum(rows) - 1
+    kids = np.where(kids >= 0, pos[np.maximum(kids, 0)], -1).astype(np.int32)
     vec = (np.asarray(vals, np.float32), np.asarray(pm.initial_y)[owners].astype(np.float32),
-           np.asarray(acts, np.int32), owners)
+           np.asarray(acts, np.int32), owners, kids)
     pts = (np.zeros((0, y_n), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int32))
     j = jnp.asarray
     template = SolverState(
         **{f.name: None for f in dataclasses.fields(SolverState)}).replace(
         corner=j(corner.astype(np.float32)), start_x=j(np.asarray(starts.x, np.int32)),
+        lower_children=j(np.zeros((0, pm.live_n), np.int32)),
         start_beliefs=j(np.asarray(starts.beliefs, np.float32)),
         start_weight=j(np.asarray(starts.weight, np.float32)),
         start_action=j(np.asarray(starts.action, np.int32)),
