@@ -1,8 +1,10 @@
 """The problem zoo (avr.problems) against the shared benchmark files and independent checks.
 
-The file comparisons need ../shared/benchmarks (or $AVR_BENCHMARKS) and skip only where it is
-absent; everything else runs anywhere. The RockSample(4, 4) published-value check is in the
-default run.
+The file comparisons read ../shared/benchmarks (or $AVR_BENCHMARKS) where present, else the
+files' arrays recorded in tests/data/benchmark_arrays/ (record.py there; same tolerances, same
+pinned quirks), so they run anywhere. `test_recorded_arrays_match_the_files` keeps the record
+honest: against the files' bytes and parse where present, else against its manifest. The
+RockSample(4, 4) published-value check is in the default run.
 """
 from __future__ import annotations
 
@@ -15,16 +17,66 @@ from avr.problems import (BENCHMARK_FILES, benchmark, cost_ring, hallway, rocksa
                           write_benchmark)
 from avr.problems.rocksample import PUBLISHED
 
-from conftest import BENCHMARKS
+from conftest import BENCHMARKS, REPO
 
-shared = pytest.mark.skipif(not BENCHMARKS.is_dir(), reason=f"no shared benchmarks at {BENCHMARKS}")
 # Files print probabilities with 6 decimals; the model stores float32.
 PROB_TOL = 1e-6
+RECORDED = REPO / "tests" / "data" / "benchmark_arrays"
+
+
+def _record_module():
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("benchmark_arrays_record", RECORDED / "record.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _recorded(name):
+    """The model `load_model(name)` returned when record.py ran, rebuilt from NAME.npz."""
+    import dataclasses
+
+    import jax.numpy as jnp
+    with np.load(RECORDED / f"{name}.npz") as d:
+        cls = {"POMDP": POMDP, "MOMDP": MOMDP}[str(d["kind"])]
+        kw = {}
+        for f in dataclasses.fields(cls):
+            if f.name.endswith("_names"):
+                kw[f.name] = tuple(str(v) for v in d[f.name])
+            else:
+                kw[f.name] = jnp.asarray(d[f.name])
+    return cls(**kw)
 
 
 def _load(name):
+    """The shared file's model where the file is present, else its recorded arrays."""
+    if (BENCHMARKS / name).is_file():
+        from avr.pomdp.io import load_model
+        return load_model(BENCHMARKS / name)
+    return _recorded(name)
+
+
+@pytest.mark.parametrize("name", _record_module().FILES)
+def test_recorded_arrays_match_the_files(name):
+    """The recorded arrays are the file's: with the file present, its bytes hash to the recorded
+    digest and its parse equals the record leaf for leaf; without it, the record hashes to the
+    digests in manifest.json (written by record.py from the file)."""
+    import json
+    rec = _record_module()
+    with np.load(RECORDED / f"{name}.npz") as d:
+        arrays = dict(d)
+    entry = json.loads((RECORDED / "manifest.json").read_text())[name]
+    assert str(arrays["file_sha256"]) == entry["file_sha256"]
+    assert rec.arrays_digest(arrays) == entry["arrays_sha256"], f"{name}.npz changed: rerun record.py"
+    if not (BENCHMARKS / name).is_file():
+        return
     from avr.pomdp.io import load_model
-    return load_model(BENCHMARKS / name)
+    assert rec.file_sha256(BENCHMARKS / name) == entry["file_sha256"], f"{name} changed: rerun record.py"
+    fresh = rec.model_arrays(load_model(BENCHMARKS / name))
+    assert sorted(fresh) == sorted(k for k in arrays if k != "file_sha256")
+    for key, value in fresh.items():
+        assert value.dtype == arrays[key].dtype, key
+        np.testing.assert_array_equal(value, arrays[key], err_msg=f"{name}: {key}")
 
 
 def assert_same_model(file_model, zoo, tol=PROB_TOL, skip_obs_actions=()):
@@ -43,7 +95,6 @@ def assert_same_model(file_model, zoo, tol=PROB_TOL, skip_obs_actions=()):
         assert file_model.action_names == zoo.action_names
 
 
-@shared
 def test_tiger_matches_files():
     for name in ("Tiger.pomdp", "Tiger.pomdpx"):
         f = _load(name)
@@ -52,7 +103,6 @@ def test_tiger_matches_files():
         assert f.observation_names == tiger().observation_names
 
 
-@shared
 @pytest.mark.parametrize("n, k", [(4, 4), (5, 5), (5, 7)])
 def test_rocksample_matches_pomdp_files(n, k):
     """zmdp's .pomdp files: same arrays in the same state order (s<x><y><rocks>, then st)."""
@@ -66,7 +116,6 @@ def test_rocksample_matches_pomdp_files(n, k):
         assert f.state_names == g.state_names
 
 
-@shared
 def test_rocksample_7_8_pomdpx_matches():
     f = _load("RockSample_7_8.pomdpx")
     g = rocksample_momdp(7, 8)
@@ -76,13 +125,11 @@ def test_rocksample_7_8_pomdpx_matches():
     np.testing.assert_allclose(np.asarray(f.observation), np.asarray(g.observation), atol=PROB_TOL)
 
 
-@shared
 @pytest.mark.slow
 def test_rocksample_7_8_pomdp_matches():
     assert_same_model(_load("RockSample_7_8.pomdp"), rocksample(7, 8))
 
 
-@shared
 @pytest.mark.slow
 def test_rocksample_11_11_pomdpx_matches_but_for_a_sensor_quirk():
     """The file's check sensor for rock 10 uses rock 1's distances (a quirk of its generator);
@@ -99,7 +146,6 @@ def test_rocksample_11_11_pomdpx_matches_but_for_a_sensor_quirk():
     np.testing.assert_allclose(acc_file[:-1], acc_rock1[:-1], atol=PROB_TOL)
 
 
-@shared
 def test_tag_matches_tagavoid_pomdpx():
     f, g = _load("TagAvoid.pomdpx"), tag_momdp()
     assert (f.x_names, f.y_names, f.observation_names) == (g.x_names, g.y_names,
@@ -107,7 +153,6 @@ def test_tag_matches_tagavoid_pomdpx():
     assert_same_model(f, g, tol=1e-7)
 
 
-@shared
 def test_tag_matches_tagavoid_pomdp_but_for_four_target_moves():
     """The flat TagAvoid.pomdp is the same model except the target's move in 4 (robot, target)
     pairs per move action (16 of 3,480 rows): quirks of that file's generator, e.g. a target at
