@@ -105,10 +105,10 @@ class SolverConfig:
     # Setup (blind and upper bound iterations) may use this share of the timeout; past it the
     # iterations stop early (every iterate is a valid bound).
     setup_share: float = 0.5
-    # Exported policies keep only the vectors best at some stored witness belief (Tiger: 5
-    # vectors instead of 1,132). Off by default: on RockSample_7_8.pomdp (unconverged, under
-    # load) the compacted greedy policy simulated to 11.6 against a lower bound of 16.3.
-    compact_export: bool = False
+    # Exported policies keep only the vectors best at some stored witness belief, closed under
+    # the vectors they were backed up from (`lower_children`), so that the greedy policy still
+    # earns the lower bound (docs/solver.md, compact policies; TagAvoid.pomdpx 967 -> 423).
+    compact_export: bool = True
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -395,31 +395,37 @@ class Backup(NamedTuple):
     upper_here: Array      # []
 
 
-def _reachable_rows(pm: Prepared, x) -> Array:
-    """[A, L] bool: successor rows (a, l) of x with a positive probability from some y."""
+def _reachable_rows(pm: Prepared, x, xp=jnp) -> Array:
+    """[A, L] bool (x a scalar; [A, X, L] for x = slice(None)): successor rows (a, l) of x with
+    a positive probability from some y. xp = np: on the host (no per-op compilation)."""
     if pm.dense:
-        return jnp.any(pm.dense_o > 0, axis=1)                              # [A, L]
+        reach = xp.any(xp.asarray(pm.dense_o) > 0, axis=1)                  # [A, L]
+        return reach[:, None] if isinstance(x, slice) else reach
     parts = []
     if pm.static_a:
-        parts.append(jnp.any(pm.pl_rows[:, x] > 0, axis=-1))                # [A_s, L]
+        parts.append(xp.any(xp.asarray(pm.pl_rows)[:, x] > 0, axis=-1))     # [A_s, (X,) L]
     if pm.other_a:
-        parts.append(jnp.any(pm.prob_live[np.asarray(pm.other_a), x] > 0, axis=(1, 2)))
-    return merge_actions(pm, parts)                                         # [A, L]
+        oa = np.asarray(pm.other_a)
+        pl = xp.asarray(pm.prob_live)[oa] if isinstance(x, slice) else pm.prob_live[oa, x]
+        parts.append(xp.any(pl > 0, axis=(-3, -2)))                         # [A_o, (X,) L]
+    if len(parts) == 1:
+        return parts[0]
+    return xp.concatenate(parts, 0)[np.argsort(np.asarray(pm.static_a + pm.other_a))]
 
 
-def _blind_children(pm: Prepared, blind, keep):
+def _blind_children(pm: Prepared, blind, keep, xp=jnp):
     """Children of the blind vectors, row x * A + a: the blind vector alpha_a(x) is the value of
     repeating a, alpha_a(x) = R + gamma sum_l T O alpha_a(x'_l), so row l's child is the blind
     vector (a, x'_l), or where that one was dropped (keep [A, X] False) the first kept one that
     dominates it pointwise. -> [X * A, L] int32 (-1: unreachable row). Traceable."""
     a_n, x_n, _ = blind.shape
-    ge = jnp.all(blind[None] >= blind[:, None], -1)                          # [A, A', X]: a' >= a
-    dom = jnp.argmax(ge & keep[None], axis=1)                                # [A, X]
-    dom = jnp.where(keep, jnp.arange(a_n)[:, None], dom)
-    nx = pm.live_x                                                           # [X, A, L]
-    reach = jax.vmap(lambda x: _reachable_rows(pm, x))(jnp.arange(x_n))      # [X, A, L]
-    target = nx * a_n + dom[jnp.arange(a_n)[None, :, None], nx]              # [X, A, L]
-    return jnp.where(reach, target, -1).reshape(x_n * a_n, -1).astype(jnp.int32)
+    ge = xp.all(blind[None] >= blind[:, None], -1)                           # [A, A', X]: a' >= a
+    dom = xp.argmax(ge & keep[None], axis=1)                                 # [A, X]
+    dom = xp.where(keep, xp.arange(a_n)[:, None], dom)
+    nx = xp.asarray(pm.live_x)                                               # [X, A, L]
+    reach = xp.swapaxes(_reachable_rows(pm, slice(None), xp), 0, 1)          # [X, A, L]
+    target = nx * a_n + dom[xp.arange(a_n)[None, :, None], nx]               # [X, A, L]
+    return xp.where(reach, target, -1).reshape(x_n * a_n, -1).astype(xp.int32)
 
 
 def _backup_point(pm: Prepared, st: SolverState, x: Array, belief: Array, single_x: bool,
@@ -1637,7 +1643,7 @@ def _host_init(pm: Prepared, config: SolverConfig, blind: np.ndarray, corner: np
             vals.append(blind[a, x]); acts.append(a); owners.append(x)
     owners = np.asarray(owners, np.int32)
     rows = kept.T.reshape(-1)                                      # row x * A + a kept
-    kids = np.asarray(_blind_children(pm, jnp.asarray(blind), jnp.asarray(kept)))[rows]
+    kids = _blind_children(pm, blind, kept, np)[rows]
     pos = np.cumsum(rows) - 1
     kids = np.where(kids >= 0, pos[np.maximum(kids, 0)], -1).astype(np.int32)
     vec = (np.asarray(vals, np.float32), np.asarray(pm.initial_y)[owners].astype(np.float32),
