@@ -204,7 +204,7 @@ def test_time_limit_holds_on_a_large_problem(timeout):
     by the deadline; the bounds returned are valid (lower <= upper)."""
     model = random_sparse(10_000)
     t0 = time.perf_counter()
-    res = S.solve(model, timeout=timeout)
+    res = S.solve(model, timeout=timeout, compile_grace=0.0)   # the strict limit
     wall = time.perf_counter() - t0
     # "timeout + 10% plus load": the host stages (block search, index tables, buffers) cannot
     # be interrupted and slow down in proportion to the machine's load (a shared 2-core VM)
@@ -213,6 +213,21 @@ def test_time_limit_holds_on_a_large_problem(timeout):
     assert wall <= 1.1 * timeout + slack
     assert res.lower <= res.upper
     assert np.isfinite(res.lower) and np.isfinite(res.upper)
+
+
+def test_compile_grace_runs_a_round_past_a_short_timeout():
+    """A timeout shorter than the first compilation: with the default grace the solve still
+    compiles and runs one round (its bounds are better than the setup's), then stops; with
+    compile_grace=0 it returns at the deadline. Each model has a shape no other test compiles."""
+    graced = S.solve(random_sparse(13, seed=3), timeout=0.05, compile_grace=120.0)
+    assert len(graced.history) >= 2                    # the setup record, then one round
+    assert graced.history[-1]["upper"] - graced.history[-1]["lower"] < \
+        graced.history[0]["upper"] - graced.history[0]["lower"]
+    assert graced.lower <= graced.upper
+    strict = S.solve(random_sparse(14, seed=4), timeout=0.05, compile_grace=0.0)
+    assert len(strict.history) == 1                    # no round: compiling overran
+    assert strict.time_s <= 1.1 * 0.05 + 1.0 + 0.5 * os.getloadavg()[0]
+    assert strict.lower <= strict.upper
 
 
 def corridor(n=100, discount=0.999):

@@ -1497,8 +1497,13 @@ def setup_bounds(prepared: Prepared, deadline: float):
 def solve(model, config: Optional[SolverConfig] = None, *, key=None, timeout: float = 60.0,
           precision: float = 1e-3, progress: Optional[Callable[[dict], None]] = None,
           seed: Optional[int] = None, trials: Optional[int] = None,
-          depth: Optional[int] = None) -> SolveResult:
+          depth: Optional[int] = None, compile_grace: Optional[float] = None) -> SolveResult:
     """Anytime point-based solve. Stops when upper - lower at b0 <= precision or after timeout s.
+
+    compile_grace: the first compilations of a problem's shape (setup bounds, bounds at b0, the
+    round) and the first round may run past the timeout by up to this many seconds (JIT
+    compilation on a loaded CPU can take longer than a short timeout; without it such a solve
+    returns the trivial bounds). Default: the timeout, clipped to [10, 60] s. 0: strict timeout.
 
     model: POMDP or MOMDP. config: SolverConfig (every knob). key: a jax PRNG key; seed=n is
     kept as an alias for key=jax.random.key(n), and trials= / depth= for the config fields.
@@ -1516,30 +1521,37 @@ def solve(model, config: Optional[SolverConfig] = None, *, key=None, timeout: fl
     # Full f32 matrix products: GPUs default to TF32 (10-bit mantissa), which is far too coarse
     # for bound comparisons at 1e-8 of the value scale.
     with jax.default_matmul_precision("highest"):
-        return _solve(model, config, key, float(timeout), float(precision), progress)
+        grace = min(60.0, max(10.0, float(timeout))) if compile_grace is None else compile_grace
+        return _solve(model, config, key, float(timeout), float(precision), progress,
+                      float(grace))
 
 
-def _solve(model, config: SolverConfig, key, timeout, precision, progress) -> SolveResult:
+def _solve(model, config: SolverConfig, key, timeout, precision, progress,
+           compile_grace) -> SolveResult:
     start = time.perf_counter()
     deadline = start + timeout
+    # The first compilation of a new shape (bounds at b0, the round) and the first round may run
+    # past the timeout by up to compile_grace s, so that a short solve on a loaded machine
+    # returns a solved round rather than the trivial bounds; compile_grace=0 is strict.
+    grace_until = deadline + compile_grace
     momdp, red = reduce_model(model, config)
-    if time.perf_counter() >= deadline:
+    if time.perf_counter() >= grace_until:
         return _trivial_result(model, start)
     pm = prepare(momdp)
     a_n, x_n, y_n, k_n, o_n, j_n = pm.shape
     config = _resolve(config, float(np.asarray(pm.discount)), y_n)
-    if time.perf_counter() >= deadline:
+    if time.perf_counter() >= grace_until:
         return _trivial_result(model, start)
     blind, corner = setup_bounds(pm, start + config.setup_share * timeout)
     starts = _root_starts(pm, red)
     capacity = capacities(config, pm)
-    if time.perf_counter() >= deadline:
+    if time.perf_counter() >= grace_until:
         return _trivial_result(model, start)
     st = _host_init(pm, config, np.asarray(blind), np.asarray(corner), starts, capacity, precision)
     per_round = config.trials * config.depth
     history = []
     # The bounds at b0 need one more compilation: past the deadline, the trivial bounds.
-    first = _before(deadline, lambda: jax.device_get(_bounds_jit(pm, st, config=config)))
+    first = _before(grace_until, lambda: jax.device_get(_bounds_jit(pm, st, config=config)))
     if first is None:
         r = np.asarray(pm.reward)
         gamma = float(np.asarray(pm.discount))
@@ -1555,7 +1567,9 @@ def _solve(model, config: SolverConfig, key, timeout, precision, progress) -> So
         history.append(rec)
         if progress is not None:
             progress(rec)
-        if upper - lower <= precision or now >= timeout:
+        if upper - lower <= precision:
+            break
+        if now >= timeout and (round_times or time.perf_counter() >= grace_until):
             break
         prune = int(st.num_lower) > config.prune_growth * pruned_at or \
             int(st.num_upper) > config.prune_growth * pruned_pts
@@ -1581,15 +1595,15 @@ def _solve(model, config: SolverConfig, key, timeout, precision, progress) -> So
                     exe = _step_jit.lower(pm, st, sub, config=config).compile()
                     _COMPILED[sig] = exe
                     return exe
-                if _before(deadline, compile_round) is None:
+                if _before(grace_until if not round_times else deadline, compile_round) is None:
                     break              # compiling would overrun the timeout: stop here
             compiled[shapes] = _COMPILED[sig]
             compile_times.append(time.perf_counter() - t_compile)
         t_round = time.perf_counter()
         if not round_times:   # the first round's cost is unknown: run it on a copy, with a deadline
             fresh = jax.tree_util.tree_map(jnp.copy, st)
-            out = _before(deadline + 0.05 * timeout,
-                          lambda: jax.block_until_ready(compiled[shapes](pm, fresh, sub)))
+            limit = deadline + 0.05 * timeout if time.perf_counter() < deadline else grace_until
+            out = _before(limit, lambda: jax.block_until_ready(compiled[shapes](pm, fresh, sub)))
             if out is None:
                 break
             st = out[0]
