@@ -146,7 +146,7 @@ TINY_DECISION = np.array([[0.0, 2.0], [2.0, 0.0]])
 TINY_DISCOUNT = 0.99
 # The solve stops once upper - lower <= TINY_PRECISION (a few rounds once compiled); the timeout
 # only guards a cold compilation cache on a loaded CPU (the first round runs after compiling).
-TINY_SOLVE_S = 120.0
+TINY_SOLVE_S = 40.0
 TINY_PRECISION = 5e-3
 # The solver's policy must match a depth-limited expectimax; 6 steps is beyond any optimal
 # episode here (each scan costs >= 0.1 and the error to remove is at most 1).
