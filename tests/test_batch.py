@@ -15,9 +15,10 @@ import jax
 import numpy as np
 import pytest
 
+from avr.pomdp import batch
 from avr.pomdp.batch import solve_batch
 from avr.pomdp.model import ModelError, make_momdp, make_pomdp
-from avr.pomdp.solver import SolverConfig
+from avr.pomdp.solver import SolverConfig, init, step
 from test_solver import exact_vi, momdp_as_pomdp, random_momdp, random_pomdp, vi_error
 
 REPO = Path(__file__).resolve().parents[1]
@@ -76,6 +77,71 @@ def test_batched_momdp_variants_bracket_exact_value():
         assert lo <= exact + err and up >= exact - err, (lo, exact, up)
         assert up - lo < 0.05 * max(1.0, abs(exact))
         assert set(np.asarray(al.x).tolist()) <= {0, 1}
+
+
+def _variant(tree, axes, i):
+    """Variant i of a stacked tree (axes: `batch_axes`, or None: every leaf is stacked)."""
+    if axes is None:
+        return jax.tree_util.tree_map(lambda a: a[i], tree)
+    return jax.tree_util.tree_map(lambda a, ax: a if ax is None else a[i], tree, axes)
+
+
+@pytest.mark.parametrize("kind", ["pomdp", "momdp"])
+def test_batched_step_is_solver_step_per_variant(kind):
+    """`batched_step` (the round's loop outside the vmap, finished variants masked) gives each
+    variant exactly what `solver.step` gives it alone, and leaves a variant with run=False
+    untouched. Reference: `step` on the variant alone (its own while_loop)."""
+    if kind == "pomdp":
+        models = pomdp_variants()
+    else:
+        base = random_momdp(5)
+        models = [make_momdp(base.next_x, base.next_y, base.next_prob, base.observation,
+                             np.asarray(base.reward) * sc + of, base.initial_x, base.initial_y, g)
+                  for sc, of, g in [(1.0, 0.0, 0.7), (0.5, -2.0, 0.65), (2.0, 1.0, 0.8)]]
+    momdps, _ = batch.reduce_batch(models, CFG)
+    pm = batch.prepare_batch(momdps)
+    axes = batch.batch_axes(pm)
+    blind, corner = batch._batched_bounds(pm, axes)
+    m_n = len(models)
+    states = jax.vmap(lambda p, b, c: init(p, CFG, blind=b, corner=c, capacity=CAP),
+                      in_axes=(axes, 0, 0))(pm, blind, corner)
+    ref = [_variant(states, None, i) for i in range(m_n)]
+    run = np.array([True, False, True])
+    step_jit = jax.jit(step, static_argnames="config")
+    for r in range(4):
+        keys = jax.random.split(jax.random.key(r), m_n)
+        before = states
+        states, lower, upper, depth = jax.jit(batch.batched_step, static_argnames="config")(
+            pm, states, keys, run, config=CFG)
+        for i in range(m_n):
+            if not run[i]:   # untouched
+                for a, b in zip(jax.tree_util.tree_leaves(_variant(states, None, i)),
+                                jax.tree_util.tree_leaves(_variant(before, None, i))):
+                    np.testing.assert_array_equal(a, b)
+                continue
+            ref[i], info = step_jit(_variant(pm, axes, i), ref[i], keys[i], config=CFG)
+            got = _variant(states, None, i)
+            assert int(got.num_lower) == int(ref[i].num_lower) > 0
+            assert int(got.num_upper) == int(ref[i].num_upper)
+            assert int(depth[i]) == int(info.depth)
+            np.testing.assert_allclose(lower[i], info.lower, rtol=1e-5, atol=1e-5)
+            np.testing.assert_allclose(upper[i], info.upper, rtol=1e-5, atol=1e-5)
+            n, u = int(got.num_lower), int(got.num_upper)
+            np.testing.assert_allclose(got.lower_values[:n], ref[i].lower_values[:n], rtol=1e-5, atol=1e-5)
+            np.testing.assert_array_equal(got.lower_action[:n], ref[i].lower_action[:n])
+            np.testing.assert_array_equal(got.lower_children[:n], ref[i].lower_children[:n])
+            np.testing.assert_allclose(got.upper_values[:u], ref[i].upper_values[:u], rtol=1e-5, atol=1e-5)
+
+
+def test_stops_early_when_every_gap_closes():
+    """With a loose precision the loop ends before `steps` (rounds < steps) and every gap is
+    within it; with precision 0 it runs all the rounds asked for."""
+    models = pomdp_variants()
+    loose = solve_batch(models, CFG, jax.random.key(0), steps=200, capacity=CAP, precision=0.05)
+    assert loose.rounds < 200
+    assert np.all(loose.upper - loose.lower <= 0.05 + 1e-6)
+    tight = solve_batch(models, CFG, jax.random.key(0), steps=6, capacity=CAP, precision=0.0)
+    assert tight.rounds == 6
 
 
 def test_rejects_variants_of_different_structure():

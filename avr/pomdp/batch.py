@@ -37,9 +37,11 @@ import numpy as np
 from avr.pomdp.bounds import (BOUND_MAX_ITERS, Prepared, batch_axes, bound_iterations, bound_start,
                               prepare_batch)
 from avr.pomdp.model import AlphaVectors, MOMDP, POMDP, ModelError, as_momdp
-from avr.pomdp.solver import (SolverConfig, SolverState, _Reduction, _blocks_pay, _resolve,
-                              _to_flat_vectors, blocks_to_momdp, bounds_at_start, compact, export,
-                              init, observed_blocks, step, trial_depth)
+from avr.pomdp.solver import (SolverConfig, SolverState, _Reduction, _Trials, _backup_point,
+                              _blocks_pay, _dedupe, _insert_points, _insert_vectors, _resolve,
+                              _root_values, _start_probs, _start_values, _to_flat_vectors,
+                              blocks_to_momdp, bounds_at_start, compact, export, init,
+                              observed_blocks, step, trial_depth)
 
 Array = jax.Array
 
@@ -51,9 +53,10 @@ class BatchResult:
     lower: np.ndarray     # [M] lower bound at b0
     upper: np.ndarray     # [M] upper bound at b0
     time_s: float         # wall time of the whole call (compilation included)
-    steps: int
+    steps: int            # the most rounds asked for
     prepared: Prepared    # stacked (float leaves [M, ...])
     state: SolverState    # stacked final states ([M, ...])
+    rounds: int = 0       # rounds run (fewer than steps when every variant's gap closed first)
 
 
 def _unstack(models):
@@ -118,20 +121,123 @@ def _batched_bounds(pm: Prepared, axes: Prepared):
     return blind, q.max(1)
 
 
+# ----------------------------------------------------------------------------------------------
+# The batched round. `vmap(step)` vmaps the round's while_loop, whose trip count differs between
+# variants: JAX then turns every iteration into select(still running, new carry, old carry) over
+# the whole carry, i.e. a copy of every variant's buffers (vectors, points, index tables) per
+# trial step, which made the batch cost scale with the capacity instead of the vectors in use.
+# Here the while_loop runs OUTSIDE the vmap with an unbatched predicate (some variant still
+# running) and its body is vmap(one trial step) in which a finished variant is a no-op (its
+# insertions are masked off, its small carry kept): the buffers are only ever written in place.
+# Per variant the result is exactly `solver.step` (tests/test_batch.py checks it).
+
+def _round_start(pm: Prepared, st: SolverState, key: Array, run: Array, cfg: SolverConfig):
+    """One variant's start of a round: the bounds at b0, the trials' start nodes and targets
+    (as in solver.step / solver._round) -> (carry, eps_t [B], lower [], upper [])."""
+    lo_r, up_r = _start_values(pm, st, cfg)
+    lower, upper, q_lo, q_up = _root_values(pm, st, lo_r, up_r)
+    start_p = _start_probs(pm, st, cfg, lo_r, up_r, q_lo, q_up)
+    eps = jnp.maximum(cfg.kappa * (upper - lower), 0.5 * st.target_gap).astype(jnp.float32)
+    trials, depth, y_n = cfg.trials, cfg.depth, pm.shape[2]
+    key, k_root, k_eps = jax.random.split(key, 3)
+    i0 = jax.random.categorical(k_root, jnp.log(start_p), shape=(trials,))
+    x0, b0 = st.start_x[i0].astype(jnp.int32), st.start_beliefs[i0]
+    eps_t = eps * jax.random.uniform(k_eps, (trials,), minval=cfg.kappa_spread, maxval=1.0)
+    c = _Trials(phase=jnp.where(run, 0, 2).astype(jnp.int32), t=jnp.int32(0),
+                t_end=jnp.int32(0), x=x0, belief=b0, active=jnp.ones(trials, bool),
+                path_x=jnp.zeros((depth, trials), jnp.int32),
+                path_beliefs=jnp.zeros((depth, trials, y_n), b0.dtype),
+                path_active=jnp.zeros((depth, trials), bool), key=key, state=st)
+    return c, eps_t, lower, upper
+
+
+def _trial_step(pm: Prepared, eps_t: Array, c: _Trials, cfg: SolverConfig) -> _Trials:
+    """One iteration of solver._round's loop for one variant (forward step of the B trials, or
+    backup of one path depth), a no-op once the variant's round is done (phase 2)."""
+    single_x = pm.succ.shape[0] == 1
+    trials, depth = cfg.trials, cfg.depth
+    gamma = pm.discount
+    running = c.phase < 2
+    fwd = c.phase == 0
+    t = jnp.where(fwd, c.t, c.t - 1)
+    t_safe = jnp.clip(t, 0, depth - 1)
+    xin = jnp.where(fwd, c.x, c.path_x[t_safe])
+    bin_ = jnp.where(fwd, c.belief, c.path_beliefs[t_safe])
+    vin = jnp.where(fwd, c.active, c.path_active[t_safe])
+    st = c.state
+    tol = st.improve_tol
+    rows = jnp.arange(trials)
+    out = jax.vmap(lambda xx, bb: _backup_point(pm, st, xx, bb, single_x, cfg))(xin, bin_)
+
+    ok = _dedupe(xin, bin_, vin & ~fwd & running)
+    st = _insert_vectors(st, out.new_vector, bin_, out.new_action, xin,
+                         ok & (out.new_lower > out.lower_here + tol), out.new_children)
+    st = _insert_points(st, bin_, out.new_upper, xin, ok & (out.new_upper < out.upper_here - tol))
+
+    key, k_a, k_o = jax.random.split(c.key, 3)
+    thresh = eps_t * gamma ** (-t_safe.astype(bin_.dtype))
+    gap = out.upper_here - out.lower_here
+    q_up = out.q_upper + 1e-6 * tol * jax.random.uniform(k_a, out.q_upper.shape)
+    act = jnp.argmax(q_up, axis=-1)
+    if cfg.explore > 0:
+        k_x, k_r = jax.random.split(jax.random.fold_in(k_a, 1))
+        plausible = out.q_upper >= jnp.max(out.q_lower, axis=-1, keepdims=True)
+        other = jax.random.categorical(k_r, jnp.where(plausible, 0.0, -jnp.inf), axis=-1)
+        explore = (rows > 0) & (jax.random.uniform(k_x, (trials,)) < cfg.explore) & \
+            jnp.any(plausible, axis=-1)
+        act = jnp.where(explore, other, act)
+    sel = lambda arr: jnp.take_along_axis(arr, act[:, None, None], axis=1)[:, 0]
+    excess = jnp.maximum(sel(out.succ_upper) - sel(out.succ_lower)
+                         - sel(out.succ_prob) * (thresh / gamma)[:, None], 0.0)
+    has = jnp.any(excess > 0, axis=-1)
+    pick = jax.random.categorical(k_o, jnp.log(jnp.where(has[:, None], excess, 1.0)), axis=-1)
+    nb = out.successors[rows, act, pick]
+    nb = nb / jnp.maximum(nb.sum(-1, keepdims=True), 1e-30)
+    nx = pm.live_x[xin, act, pick]
+    active = c.active & (gap > thresh) & has
+    path_x = c.path_x.at[t_safe].set(jnp.where(fwd, xin, c.path_x[t_safe]))
+    path_b = c.path_beliefs.at[t_safe].set(jnp.where(fwd, bin_, c.path_beliefs[t_safe]))
+    path_v = c.path_active.at[t_safe].set(jnp.where(fwd, c.active, c.path_active[t_safe]))
+    t_new = jnp.where(fwd, t + 1, t)
+    go_back = fwd & ((t_new >= depth) | ~jnp.any(active))
+    phase = jnp.where(go_back, 1, jnp.where(~fwd & (t <= 0), 2, c.phase))
+    return _Trials(phase=jnp.where(running, phase, c.phase).astype(jnp.int32),
+                   t=jnp.where(running, t_new, c.t),
+                   t_end=jnp.where(go_back, t_new, c.t_end), x=jnp.where(fwd, nx, c.x),
+                   belief=jnp.where(fwd, nb, c.belief), active=jnp.where(fwd, active, c.active),
+                   path_x=path_x, path_beliefs=path_b, path_active=path_v, key=key, state=st)
+
+
+def batched_step(pm: Prepared, states: SolverState, keys: Array, run: Array,
+                 config: SolverConfig):
+    """One round of every variant whose `run` [M] is set (the others are left unchanged), with
+    the round's loop outside the vmap. Per variant the same as `solver.step(pm_i, state_i,
+    keys[i], config)`. Traceable; config must be resolved (config.depth set).
+    -> (states, lower [M], upper [M] at b0 before the round, depth [M])."""
+    axes = batch_axes(pm)
+    c, eps_t, lower, upper = jax.vmap(lambda p, s, k, r: _round_start(p, s, k, r, config),
+                                      in_axes=(axes, 0, 0, 0))(pm, states, keys, run)
+    one = jax.vmap(lambda p, e, cc: _trial_step(p, e, cc, config), in_axes=(axes, 0, 0))
+    c = jax.lax.while_loop(lambda cc: jnp.any(cc.phase < 2), lambda cc: one(pm, eps_t, cc), c)
+    return c.state, lower, upper, c.t_end
+
+
 @partial(jax.jit, static_argnames=("config", "steps", "capacity"))
 def _run(pm: Prepared, blind: Array, corner: Array, key: Array, precision: Array, *,
          config: SolverConfig, steps: int, capacity):
-    """init, then `steps` rounds of vmap(step) with in-graph compaction of full buffers;
-    -> (states [M, ...], lower [M], upper [M])."""
+    """init, then up to `steps` rounds of `batched_step` (stopping early once every variant's
+    gap at b0 is within precision; converged variants skip their rounds), with in-graph
+    compaction of full buffers; -> (states [M, ...], lower [M], upper [M], rounds [])."""
     axes = batch_axes(pm)
     states = jax.vmap(lambda p, b, c: init(p, config, blind=b, corner=c, capacity=capacity,
                                            precision=precision), in_axes=(axes, 0, 0))(pm, blind, corner)
     n_cap, u_cap = capacity
     per_round = config.trials * config.depth
     m_n = blind.shape[0]
+    bounds = jax.vmap(lambda p, s: bounds_at_start(p, s, config), in_axes=(axes, 0))
 
-    def body(_, carry):
-        states, key = carry
+    def body(carry):
+        i, states, key, run = carry
         key, sub = jax.random.split(key)
         full = (states.num_lower + per_round > config.fill_ratio * n_cap) | \
             (states.num_upper + per_round > config.fill_ratio * u_cap) | states.overflow
@@ -143,13 +249,17 @@ def _run(pm: Prepared, blind: Array, corner: Array, key: Array, precision: Array
 
         # The predicate is over all variants (unbatched), so the pruning runs only when needed.
         states = jax.lax.cond(jnp.any(full), prune, lambda s: s, states)
-        states, _ = jax.vmap(lambda p, s, k: step(p, s, k, config),
-                             in_axes=(axes, 0, 0))(pm, states, jax.random.split(sub, m_n))
-        return states, key
+        states, lower, upper, _ = batched_step(pm, states, jax.random.split(sub, m_n), run,
+                                               config)
+        # `run` is the gap before this round: a variant that converged during it runs one more
+        # round at most (one round of information is cheaper than a second bounds evaluation).
+        return i + 1, states, key, run & (upper - lower > precision)
 
-    states, _ = jax.lax.fori_loop(0, steps, body, (states, key))
-    lower, upper = jax.vmap(lambda p, s: bounds_at_start(p, s, config), in_axes=(axes, 0))(pm, states)
-    return states, lower, upper
+    cond = lambda carry: (carry[0] < steps) & jnp.any(carry[3])
+    rounds, states, _, _ = jax.lax.while_loop(cond, body, (jnp.int32(0), states, key,
+                                                           jnp.ones(m_n, bool)))
+    lower, upper = bounds(pm, states)
+    return states, lower, upper, rounds
 
 
 def _shard(tree, axes, mesh):
@@ -193,8 +303,8 @@ def solve_batch(models: Sequence, config: Optional[SolverConfig] = None, key=Non
             mesh = Mesh(devices, ("variants",))
             pm = _shard(pm, axes, mesh)
         blind, corner = _batched_bounds(pm, axes)
-        states, lower, upper = _run(pm, blind, corner, key, jnp.float32(precision),
-                                    config=config, steps=int(steps), capacity=capacity)
+        states, lower, upper, rounds = _run(pm, blind, corner, key, jnp.float32(precision),
+                                            config=config, steps=int(steps), capacity=capacity)
         states = jax.block_until_ready(states)
     host = jax.device_get(states)
     pm_host = jax.device_get(pm)
@@ -208,4 +318,4 @@ def solve_batch(models: Sequence, config: Optional[SolverConfig] = None, key=Non
                                        float(np.asarray(pm_i.discount))))
     return BatchResult(alphas=alphas, lower=np.asarray(lower, np.float64),
                        upper=np.asarray(upper, np.float64), time_s=time.perf_counter() - t0,
-                       steps=int(steps), prepared=pm, state=states)
+                       steps=int(steps), prepared=pm, state=states, rounds=int(rounds))
