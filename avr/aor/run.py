@@ -238,6 +238,16 @@ def view_cost(arrays: AORArrays, leaves) -> Array:
             + leaves["lambda_e"] * j_e / jnp.mean(j_e)), j_e
 
 
+def planning_reward(base_reward: Array, move_mask: Array, arrays: AORArrays, leaves):
+    """The MOMDP reward [A, X, Y] at these leaves: the view-cost-free reward minus the view cost
+    of the destination on every move row (avr.aor.task.build_momdp's layout). -> (reward,
+    view cost [V], J_E [V])."""
+    cost, j_e = view_cost(arrays, leaves)
+    v = cost.shape[0]
+    per_action = jnp.zeros(base_reward.shape[0], jnp.float32).at[:v].set(cost)     # [A]
+    return base_reward - (move_mask * per_action[:, None])[..., None], cost, j_e
+
+
 def _nan_rms(a: Array) -> Array:
     ok = jnp.isfinite(a)
     n = ok.sum()
@@ -254,11 +264,9 @@ def _make_run(config, pm, move_mask, scfg, capacity, bound_iters: int):
 
     def fn(arrays: AORArrays, leaves: Dict[str, Array], key: Array):
         k_solve, k_eval = jax.random.split(key)
-        cost, j_e = view_cost(arrays, leaves)
+        reward, cost, j_e = planning_reward(pm.reward, move_mask, arrays, leaves)
         v = cost.shape[0]
-        a_n = pm.reward.shape[0]
-        per_action = jnp.zeros(a_n, jnp.float32).at[:v].set(cost)             # [A]
-        p = pm.replace(reward=pm.reward - (move_mask * per_action[:, None])[..., None])
+        p = pm.replace(reward=reward)
         alphas, lower, upper, overflow, num = solve_pure(p, k_solve, scfg, steps=int(config.pure_solver.steps),
                                                          capacity=capacity, bound_iters=bound_iters,
                                                          precision=precision)
