@@ -397,3 +397,62 @@ def test_sparse_entry_past_vector_length_and_quoted_model_name(tmp_path):
     write_policy(al, out, model_name='a "quoted" & <odd> name')
     assert '&quot;quoted&quot; &amp; &lt;odd>' in out.read_text()
     np.testing.assert_allclose(read_policy(out).values, al.values)
+
+
+# ----------------------------------------------------------------------------------------------
+# POMDPX sparse CPT: the entry counter orders block entries and single cells alike
+# (mutation survivor pomdpx.py:110 `self.n += 1` -> `self.n = 1`)
+
+_SPARSE_ORDER = """\
+<?xml version="1.0"?>
+<pomdpx version="1.0" id="order">
+<Discount>0.9</Discount>
+<Variable>
+<StateVar vnamePrev="h0" vnameCurr="h1"><ValueEnum>a b c</ValueEnum></StateVar>
+<ObsVar vname="o"><ValueEnum>lo hi</ValueEnum></ObsVar>
+<ActionVar vname="act"><ValueEnum>stay move</ValueEnum></ActionVar>
+<RewardVar vname="r"/>
+</Variable>
+<InitialStateBelief>
+<CondProb><Var>h0</Var><Parent>null</Parent><Parameter type="TBL">
+<Entry><Instance>-</Instance><ProbTable>uniform</ProbTable></Entry></Parameter></CondProb>
+</InitialStateBelief>
+<StateTransitionFunction>
+<CondProb><Var>h1</Var><Parent>act h0</Parent><Parameter type="TBL">
+<Entry><Instance>* - -</Instance><ProbTable>identity</ProbTable></Entry>
+<Entry><Instance>move a a</Instance><ProbTable>0.0</ProbTable></Entry>
+<Entry><Instance>move a -</Instance><ProbTable>0.5 0.5 0.0</ProbTable></Entry>
+<Entry><Instance>move a a</Instance><ProbTable>0.2</ProbTable></Entry>
+<Entry><Instance>move a b</Instance><ProbTable>0.8</ProbTable></Entry>
+</Parameter></CondProb>
+</StateTransitionFunction>
+<ObsFunction>
+<CondProb><Var>o</Var><Parent>act h1</Parent><Parameter type="TBL">
+<Entry><Instance>* * -</Instance><ProbTable>0.5 0.5</ProbTable></Entry></Parameter></CondProb>
+</ObsFunction>
+<RewardFunction>
+<Func><Var>r</Var><Parent>act</Parent><Parameter type="TBL">
+<Entry><Instance>-</Instance><ValueTable>-1 -2</ValueTable></Entry></Parameter></Func>
+</RewardFunction>
+</pomdpx>
+"""
+
+
+@pytest.mark.parametrize("expand", [1, 1 << 20])
+def test_pomdpx_sparse_cpt_orders_singles_after_blocks(tmp_path, monkeypatch, expand):
+    """Last writer wins across a block, a single cell, a block and two single cells (the two
+    kinds of entry share one counter). By hand: h1 | move, a = (0.2, 0.8, 0) (the last two
+    cells override the block before them, which overrides identity and the first cell); every
+    other row is identity. Forced through the sparse reader (as a big flat CPT is read) with and
+    without expanded blocks, and read densely: all three give that table."""
+    import avr.pomdp.io.pomdpx as px
+    from avr.pomdp.io import load_model
+    from avr.pomdp.model import dense_transition
+    path = tmp_path / "order.pomdpx"
+    path.write_text(_SPARSE_ORDER)
+    expect = np.array([np.eye(3), np.eye(3)])
+    expect[1, 0] = [0.2, 0.8, 0.0]
+    np.testing.assert_allclose(dense_transition(load_model(path)), expect, atol=1e-7)
+    monkeypatch.setattr(px, "_SPARSE_CPT", 8)          # the h1 table has 2 * 3 * 3 = 18 cells
+    monkeypatch.setattr(px, "_EXPAND", expand)
+    np.testing.assert_allclose(dense_transition(load_model(path)), expect, atol=1e-7)

@@ -125,9 +125,32 @@ def test_rocksample_7_8_pomdpx_matches():
     np.testing.assert_allclose(np.asarray(f.observation), np.asarray(g.observation), atol=PROB_TOL)
 
 
+def _sparse_transition(model, a):
+    """Action a's [S, S'] transition of a flat POMDP as a CSR matrix (duplicate slots summed)."""
+    from scipy.sparse import csr_matrix
+    nxt, prob = np.asarray(model.next_state[a]), np.asarray(model.next_prob[a], np.float64)
+    s, k = prob.shape
+    rows = np.repeat(np.arange(s), k)
+    return csr_matrix((prob.ravel(), (rows, nxt.ravel())), shape=(s, s))
+
+
 @pytest.mark.slow
 def test_rocksample_7_8_pomdp_matches():
-    assert_same_model(_load("RockSample_7_8.pomdp"), rocksample(7, 8))
+    """assert_same_model's checks without its dense [A, S, S'] (13 x 12,545^2 floats, 16 GB):
+    the transition compared one action at a time as sparse matrices (same atol on every cell)."""
+    f, g = to_flat(_load("RockSample_7_8.pomdp")), to_flat(rocksample(7, 8))
+    assert (f.num_actions, f.num_states, f.num_observations) == (g.num_actions, g.num_states,
+                                                                  g.num_observations)
+    for a in range(f.num_actions):
+        d = abs(_sparse_transition(f, a) - _sparse_transition(g, a))
+        assert d.nnz == 0 or d.max() <= PROB_TOL, f"action {a}: |T_file - T_zoo| = {d.max()}"
+    np.testing.assert_allclose(np.asarray(f.observation), np.asarray(g.observation), atol=PROB_TOL)
+    np.testing.assert_allclose(np.asarray(f.reward), np.asarray(g.reward), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(f.initial_belief), np.asarray(g.initial_belief),
+                               atol=PROB_TOL)
+    assert float(f.discount) == pytest.approx(float(g.discount))
+    if f.action_names:
+        assert f.action_names == g.action_names
 
 
 @pytest.mark.slow
