@@ -17,11 +17,13 @@ swapped for `load(path, VPRConfig)`.
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Any, Dict, List, Literal, Optional, Tuple, Type, TypeVar, Union
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (BaseModel, ConfigDict, Field, ValidationError, ValidationInfo,
+                      field_validator, model_validator)
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -127,6 +129,11 @@ def _format(err: ValidationError, data, source: str, lines: Dict[str, int], pref
                                                            any(c in p for c in "[]()") and
                                                            not p[:1].isupper())]
         dotted = ".".join(str(p) for p in loc)
+        if not loc and e["type"] == "value_error":
+            # a whole-model rule whose message starts with the key it is about ("cost.x (2) ...")
+            head = re.match(r"[A-Za-z_][\w.]*", e["msg"].split(", ", 1)[-1])
+            if head and head.group(0).rstrip(".") in lines:
+                dotted = head.group(0).rstrip(".")
         full = f"{prefix}.{dotted}" if prefix and dotted else (prefix or dotted or "top level")
         where = source
         probe = full
@@ -134,7 +141,7 @@ def _format(err: ValidationError, data, source: str, lines: Dict[str, int], pref
             probe = probe.rsplit(".", 1)[0]
         if probe in lines:
             where = f"{source}:{lines[probe]}"
-        value = _value_at(data, loc)
+        value = _value_at(data, loc or dotted.split(".")) if dotted else None
         shown = f" = {value!r}" if value is not None and e["type"] != "extra_forbidden" else ""
         msg = e["msg"]
         if e["type"] == "extra_forbidden":
@@ -164,6 +171,24 @@ def load(path, model: Type[M], overrides=()) -> M:
     data, lines = read_yaml(path)
     data = apply_overrides(data, overrides)
     return validate(data, model, source=str(path), lines=lines)
+
+
+def to_dataclass(model: BaseModel, cls):
+    """The validated `model` as the frozen dataclass `cls` with the same field names (nested
+    dataclass fields from the nested models): the experiments' in-memory config form, so that
+    their cache keys (dataclasses.asdict / repr) stay what they were."""
+    import dataclasses
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        value = getattr(model, f.name)
+        default = f.default if f.default is not dataclasses.MISSING else (
+            f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
+        if dataclasses.is_dataclass(default) and isinstance(value, BaseModel):
+            value = to_dataclass(value, type(default))
+        elif isinstance(value, dict):
+            value = json.loads(json.dumps(value))
+        kwargs[f.name] = value
+    return cls(**kwargs)
 
 
 def to_dict(cfg: BaseModel) -> dict:
@@ -296,6 +321,15 @@ class VPRDomains(Frozen):
     planner: str = "spring"
     test: str = "early_spring"
 
+    @field_validator("classifier", "planner", "test")
+    @classmethod
+    def _season(cls, v: str, info: ValidationInfo) -> str:
+        from avr.vpr.scenes import SEASONS
+        if v not in SEASONS:
+            raise ValueError(f"domains.{info.field_name}: unknown season {v!r} (known: "
+                             f"{sorted(SEASONS)})")
+        return v
+
 
 class VPRClassifier(Frozen):
     arch: str = "vgg_tiny"
@@ -318,6 +352,15 @@ class VPRObs(Frozen):
     edges: Tuple[float, ...] = (0.6, 0.9)
     prior_weight: float = 4.0
 
+    @model_validator(mode="after")
+    def _kind(self):
+        from avr.vpr.obsmodel import KINDS
+        if self.kind not in KINDS:
+            raise ValueError(f"obs.kind: expected one of {KINDS}, got {self.kind!r}")
+        if list(self.edges) != sorted(self.edges) or any(not 0 < e < 1 for e in self.edges):
+            raise ValueError(f"obs.edges: expected increasing values in (0, 1), got {self.edges!r}")
+        return self
+
 
 class VPRTask(Frozen):
     refine: int = Field(default=1, ge=1)
@@ -333,8 +376,17 @@ class VPRCosts(Frozen):
 
 
 class VPRSolver(Frozen):
-    timeout: float = Field(default=10.0, gt=0)
+    timeout: float = Field(default=10.0, gt=0)      # s per solve (experiments.vpr, host solver)
     precision: float = 0.5
+
+
+class PureSolver(Frozen):
+    """Budget of the pure, in-graph solve of avr.vpr.run / avr.aor.run (`steps` rounds of
+    `trials` trials of depth `depth`, None: from the discount): deterministic given the key,
+    vmappable over the cost leaves. All static (they set loop bounds and buffer sizes)."""
+    steps: int = Field(default=32, ge=1)
+    trials: int = Field(default=8, ge=1)
+    depth: Optional[int] = Field(default=None, ge=1)
 
 
 class VPRMHT(Frozen):
@@ -376,6 +428,7 @@ class VPRConfig(Frozen):
     task: VPRTask = VPRTask()
     costs: VPRCosts = VPRCosts()
     solver: VPRSolver = VPRSolver()
+    pure_solver: PureSolver = PureSolver()
     mht: VPRMHT = VPRMHT()
     eval: VPREval = VPREval()
     sweep: VPRSweep = VPRSweep()
@@ -452,6 +505,11 @@ class AORSolver(Frozen):
     lookahead: bool = True
 
 
+class AORPureSolver(PureSolver):
+    """PureSolver with depth 32: an episode has at most eval.horizon + 1 scans."""
+    depth: Optional[int] = Field(default=32, ge=1)
+
+
 class AORNvp(Frozen):
     measurement_cost: float = Field(default=1.0, gt=0)
     wrong_cost: float = Field(default=12.0, gt=0)
@@ -508,6 +566,7 @@ class AORConfig(Frozen):
     cost: AORCost = AORCost()
     proposed: AORProposed = AORProposed()
     solver: AORSolver = AORSolver()
+    pure_solver: AORPureSolver = AORPureSolver()
     nvp: AORNvp = AORNvp()
     tune: AORTune = AORTune()
     pareto: AORPareto = AORPareto()
@@ -517,6 +576,12 @@ class AORConfig(Frozen):
 
     @model_validator(mode="after")
     def _checks(self):
+        from avr.aor import objects
+        names = objects.class_names()
+        classes = names if self.classes == "all" else self.classes
+        for c in classes:
+            if c not in names:
+                raise ValueError(f"classes: unknown class {c!r} (known: {', '.join(names)})")
         if self.cost.wrong_class <= self.cost.orientation_weight * 3.141592653589793:
             raise ValueError(f"cost.wrong_class ({self.cost.wrong_class}) must exceed pi * "
                              f"cost.orientation_weight (the paper's K < K*)")
@@ -530,6 +595,33 @@ class AORConfig(Frozen):
         if overlap:
             raise ValueError(f"tune.seeds and eval.seeds share {sorted(overlap)}: lambda must be "
                              f"chosen on held-out seeds")
+        for i, d in enumerate(self.eval.distractors):
+            if len(d) != 4 or d[0] not in classes or not all(isinstance(v, (int, float))
+                                                             for v in d[1:]):
+                raise ValueError(f"eval.distractors[{i}] must be [class in 'classes', x, y, "
+                                 f"yaw_deg], got {list(d)!r}")
+        step = self.viewpoints.azimuth_step_deg
+        if step <= 0 or abs(step / 30.0 - round(step / 30.0)) > 1e-9 or 360.0 % step > 1e-9:
+            raise ValueError(f"viewpoints.azimuth_step_deg must be a multiple of 30 that divides "
+                             f"360 (the yaw grid, see avr/aor/recognition.py), got {step}")
+        tstep = self.perception.train_azimuth_step_deg
+        if tstep <= 0 or 360.0 % tstep > 1e-9:
+            raise ValueError(f"perception.train_azimuth_step_deg must divide 360, got {tstep}")
+        for key, els in (("viewpoints.elevations_deg", self.viewpoints.elevations_deg),
+                         ("perception.train_elevations_deg", self.perception.train_elevations_deg)):
+            if not els or not all(0 < e < 90 for e in els):
+                raise ValueError(f"{key} must be a non-empty list of angles in (0, 90), got "
+                                 f"{list(els)}")
+        if not self.eval.seeds:
+            raise ValueError("eval.seeds must not be empty")
+        if self.tune.seeds and (self.tune.runs < 1 or not self.tune.lambda_scales
+                                or not all(x >= 0 for x in self.tune.lambda_scales)):
+            raise ValueError("tune.runs must be >= 1 and tune.lambda_scales a non-empty list of "
+                             "numbers >= 0")
+        if not all(x >= 0 for x in self.pareto.scan_costs):
+            raise ValueError(f"pareto.scan_costs must be numbers >= 0, got {list(self.pareto.scan_costs)}")
+        if not self.eval.overview_azimuths_deg:
+            raise ValueError("eval.overview_azimuths_deg must not be empty")
         return self
 
 

@@ -1,21 +1,22 @@
 """Configuration of the paper-2 experiment (configs/aor*.yaml) as frozen dataclasses.
 
-Every YAML section maps to one dataclass below; an unknown key, a wrong type or a bad value
-raises ConfigError naming the file and the dotted key. `--set a.b=value` overrides on the command
-line go through the same checks.
+Files are read and validated by avr.config (pydantic schema `AORConfig`, the one config system
+of avr): an unknown key, a wrong type or a bad value raises ConfigError naming the file, line,
+dotted key and value; `--set a.b=value` overrides go through the same checks. The validated
+config is returned as the frozen dataclasses below (field for field the schema's,
+tests/test_config.py checks), the form experiments/aor.py passes on and hashes into its cache
+keys.
 """
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Optional
 
-import yaml
+from avr import config as _avr_config
 
-
-class ConfigError(ValueError):
-    """A bad configuration: the message names the file and the dotted key."""
+# "FILE:LINE: 'dotted.key' = value: message"
+ConfigError = _avr_config.ConfigError
 
 
 @dataclass(frozen=True)
@@ -87,6 +88,15 @@ class SolverConfig:
     precision: float = 1e-3
     discount: float = 0.99
     lookahead: bool = True           # act by one-step lookahead on the alpha vectors
+
+
+@dataclass(frozen=True)
+class PureSolverConfig:
+    """avr.aor.run's in-graph solve (not used by experiments.aor's host solver; not in its cache
+    keys)."""
+    steps: int = 32                  # rounds ...
+    trials: int = 8                  # ... of this many trials ...
+    depth: Optional[int] = 32        # ... of this depth (an episode has <= eval.horizon + 1 scans)
 
 
 @dataclass(frozen=True)
@@ -167,6 +177,7 @@ class Config:
     cost: CostConfig = field(default_factory=CostConfig)
     proposed: ProposedConfig = field(default_factory=ProposedConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
+    pure_solver: PureSolverConfig = field(default_factory=PureSolverConfig)
     nvp: NvpConfig = field(default_factory=NvpConfig)
     tune: TuneConfig = field(default_factory=TuneConfig)
     pareto: ParetoConfig = field(default_factory=ParetoConfig)
@@ -175,165 +186,19 @@ class Config:
     eval: EvalConfig = field(default_factory=EvalConfig)
 
 
-def _coerce(value, default, where: str):
-    """Check `value` against the type of the default; tuples from lists; ints accepted as floats."""
-    if isinstance(default, bool):
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where}: expected true/false, got {value!r}")
-        return value
-    if isinstance(default, int):
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where}: expected an integer, got {value!r}")
-        return value
-    if isinstance(default, float):
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where}: expected a number, got {value!r}")
-        return float(value)
-    if isinstance(default, str):
-        if not isinstance(value, str):
-            raise ConfigError(f"{where}: expected a string, got {value!r}")
-        return value
-    if isinstance(default, tuple):
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{where}: expected a list, got {value!r}")
-        return tuple(tuple(v) if isinstance(v, list) else v for v in value)
-    return value
-
-
-def _build(cls, data, where: str, source: str):
-    if not isinstance(data, dict):
-        raise ConfigError(f"{source}: '{where or 'top level'}' must be a mapping, got {data!r}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    kwargs = {}
-    for key, value in data.items():
-        dotted = f"{where}.{key}" if where else str(key)
-        if key not in fields:
-            raise ConfigError(f"{source}: unknown key '{dotted}' (known in "
-                              f"'{where or 'top level'}': {', '.join(sorted(fields))})")
-        f = fields[key]
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        if cls is Config and key == "classes":
-            if isinstance(value, list):
-                value = tuple(value)
-            if not (value == "all" or (isinstance(value, tuple) and value
-                                       and all(isinstance(c, str) for c in value))):
-                raise ConfigError(f"{source}: 'classes' must be \"all\" or a non-empty list of "
-                                  f"class names, got {value!r}")
-            kwargs[key] = value
-        elif dataclasses.is_dataclass(default):
-            kwargs[key] = _build(type(default), value, dotted, source)
-        else:
-            kwargs[key] = _coerce(value, default, f"{source}: '{dotted}'")
-    return cls(**kwargs)
-
-
-def _parse_override(text: str):
-    if "=" not in text:
-        raise ConfigError(f"--set {text!r}: expected KEY=VALUE, e.g. eval.runs=50")
-    key, value = text.split("=", 1)
-    return key.strip().split("."), yaml.safe_load(value)
-
-
 def load_config(path, overrides=()) -> Config:
-    """Read a YAML config, apply dotted `overrides` ("eval.runs=50"), validate, return Config."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: no such config file")
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as err:
-        mark = getattr(err, "problem_mark", None)
-        line = f":{mark.line + 1}" if mark is not None else ""
-        raise ConfigError(f"{path}{line}: not valid YAML ({getattr(err, 'problem', err)})") from None
-    for text in overrides:
-        keys, value = _parse_override(text)
-        node = data
-        for k in keys[:-1]:
-            node = node.setdefault(k, {})
-            if not isinstance(node, dict):
-                raise ConfigError(f"--set {text}: '{k}' is not a section")
-        node[keys[-1]] = value
-    cfg = _build(Config, data, "", str(path))
-    validate(cfg, str(path))
-    return cfg
+    """Read a YAML config, apply dotted `overrides` ("eval.runs=50"), validate (avr.config's
+    AORConfig: types, ranges, class names, the cross-field rules), return Config."""
+    return _avr_config.to_dataclass(_avr_config.load(path, _avr_config.AORConfig, overrides), Config)
 
 
-def validate(cfg: Config, source: str) -> None:
-    """Value checks that types cannot express (before anything heavy runs)."""
-    from avr.aor import objects
-    names = objects.class_names()
-    classes = names if cfg.classes == "all" else cfg.classes
-    if isinstance(classes, str) or not isinstance(classes, (list, tuple)):
-        raise ConfigError(f"{source}: 'classes' must be \"all\" or a list of class names")
-    for c in classes:
-        if c not in names:
-            raise ConfigError(f"{source}: 'classes': unknown class {c!r} (known: {', '.join(names)})")
-    for c in cfg.eval.targets:
-        if c not in classes:
-            raise ConfigError(f"{source}: 'eval.targets': {c!r} is not among 'classes'")
-    for i, d in enumerate(cfg.eval.distractors):
-        if len(d) != 4 or d[0] not in classes:
-            raise ConfigError(f"{source}: 'eval.distractors[{i}]' must be [class in 'classes', x, y, "
-                              f"yaw_deg], got {d!r}")
-    step = cfg.viewpoints.azimuth_step_deg
-    if step <= 0 or abs(step / 30.0 - round(step / 30.0)) > 1e-9 or 360.0 % step > 1e-9:
-        raise ConfigError(f"{source}: 'viewpoints.azimuth_step_deg' must be a multiple of 30 that "
-                          f"divides 360 (the yaw grid, see avr/aor/recognition.py), got {step}")
-    tstep = cfg.perception.train_azimuth_step_deg
-    if tstep <= 0 or 360.0 % tstep > 1e-9:
-        raise ConfigError(f"{source}: 'perception.train_azimuth_step_deg' must divide 360, got {tstep}")
-    for key, els in (("viewpoints.elevations_deg", cfg.viewpoints.elevations_deg),
-                     ("perception.train_elevations_deg", cfg.perception.train_elevations_deg)):
-        if not els or not all(isinstance(e, (int, float)) and 0 < e < 90 for e in els):
-            raise ConfigError(f"{source}: '{key}' must be a non-empty list of angles in (0, 90)")
-    positive = {"training.scans": cfg.training.scans,
-                "eval.runs": cfg.eval.runs, "eval.test_scans": cfg.eval.test_scans,
-                "eval.horizon": cfg.eval.horizon, "obs.yaw_bins": cfg.obs.yaw_bins,
-                "solver.timeout": cfg.solver.timeout, "viewpoints.radius": cfg.viewpoints.radius,
-                "obs.laplace": cfg.obs.laplace}
-    for key, value in positive.items():
-        if not value > 0:
-            raise ConfigError(f"{source}: '{key}' must be > 0, got {value!r}")
-    if not 0 < cfg.solver.discount <= 1:
-        raise ConfigError(f"{source}: 'solver.discount' must be in (0, 1], got {cfg.solver.discount}")
-    if cfg.cost.wrong_class <= cfg.cost.orientation_weight * 3.141592653589793:
-        raise ConfigError(f"{source}: 'cost.wrong_class' ({cfg.cost.wrong_class}) must exceed "
-                          f"pi * 'cost.orientation_weight' (the paper's K < K*)")
-    for key in ("lambda_m", "lambda_e"):
-        if getattr(cfg.proposed, key) < 0:
-            raise ConfigError(f"{source}: 'proposed.{key}' must be >= 0")
-    for key, value in (("nvp.measurement_cost", cfg.nvp.measurement_cost),
-                       ("nvp.wrong_cost", cfg.nvp.wrong_cost), ("nvp.timeout", cfg.nvp.timeout),
-                       ("eval.plan_grid_m", cfg.eval.plan_grid_m),
-                       ("eval.overview_radius", cfg.eval.overview_radius)):
-        if not value > 0:
-            raise ConfigError(f"{source}: '{key}' must be > 0, got {value!r}")
-    for key, seeds in (("eval.seeds", cfg.eval.seeds), ("tune.seeds", cfg.tune.seeds)):
-        if not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds):
-            raise ConfigError(f"{source}: '{key}' must be a list of integers, got {seeds!r}")
-    if not cfg.eval.seeds:
-        raise ConfigError(f"{source}: 'eval.seeds' must not be empty")
-    overlap = set(cfg.eval.seeds) & set(cfg.tune.seeds)
-    if overlap:
-        raise ConfigError(f"{source}: 'tune.seeds' and 'eval.seeds' share {sorted(overlap)}: lambda "
-                          f"must be chosen on held-out seeds")
-    if cfg.tune.seeds and (cfg.tune.runs < 1 or not cfg.tune.lambda_scales
-                           or not all(isinstance(x, (int, float)) and x >= 0
-                                      for x in cfg.tune.lambda_scales)):
-        raise ConfigError(f"{source}: 'tune.runs' must be >= 1 and 'tune.lambda_scales' a non-empty "
-                          f"list of numbers >= 0")
-    if not all(isinstance(x, (int, float)) and x >= 0 for x in cfg.pareto.scan_costs):
-        raise ConfigError(f"{source}: 'pareto.scan_costs' must be numbers >= 0")
-    if not cfg.eval.overview_azimuths_deg:
-        raise ConfigError(f"{source}: 'eval.overview_azimuths_deg' must not be empty")
-    if not 0 <= cfg.eval.yaw_grid_margin_deg < 15:
-        raise ConfigError(f"{source}: 'eval.yaw_grid_margin_deg' must be in [0, 15), got "
-                          f"{cfg.eval.yaw_grid_margin_deg}")
-    if not 0 <= cfg.perception.instance_jitter < 0.4:
-        raise ConfigError(f"{source}: 'perception.instance_jitter' must be in [0, 0.4), got "
-                          f"{cfg.perception.instance_jitter}")
-    if len(cfg.robot.base) != 3 or len(cfg.eval.target_position) != 2:
-        raise ConfigError(f"{source}: 'robot.base' must be [x, y, z] and 'eval.target_position' [x, y]")
+def as_config(cfg) -> Config:
+    """A Config from a Config or a validated avr.config.AORConfig."""
+    if isinstance(cfg, Config):
+        return cfg
+    if isinstance(cfg, _avr_config.AORConfig):
+        return _avr_config.to_dataclass(cfg, Config)
+    raise TypeError(f"as_config: expected Config or AORConfig, got {type(cfg).__name__}")
 
 
 def section(cfg: Config, *names) -> dict:

@@ -23,9 +23,11 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
-import yaml
+
+from avr import config as _avr_config
 
 from avr.vpr.classifier import ClassifierConfig
 from avr.vpr.obsmodel import ObsConfig
@@ -39,8 +41,8 @@ PAIRS = tuple(("proposed", m) for m in METHODS if m != "proposed")
 ABLATION_SECTIONS = ("obs", "task", "costs", "solver", "mht")
 
 
-class ConfigError(ValueError):
-    """A bad configuration value; the message names the file and dotted key."""
+# Bad configurations raise avr.config.ConfigError ("FILE:LINE: 'dotted.key' = value: message").
+ConfigError = _avr_config.ConfigError
 
 
 @dataclass(frozen=True)
@@ -54,6 +56,14 @@ class TaskConfig:
 class SolverConfig:
     timeout: float = 10.0            # s per solve
     precision: float = 0.5
+
+
+@dataclass(frozen=True)
+class PureSolverConfig:
+    """avr.vpr.run's in-graph solve (not used by this runner's host solver)."""
+    steps: int = 32                  # rounds ...
+    trials: int = 8                  # ... of this many trials ...
+    depth: Optional[int] = None      # ... of this depth (None: from the discount)
 
 
 @dataclass(frozen=True)
@@ -106,6 +116,7 @@ class Config:
     task: TaskConfig = field(default_factory=TaskConfig)
     costs: Costs = field(default_factory=Costs)
     solver: SolverConfig = field(default_factory=SolverConfig)
+    pure_solver: PureSolverConfig = field(default_factory=PureSolverConfig)
     mht: MHTConfig = field(default_factory=MHTConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     sweep: SweepConfig = field(default_factory=SweepConfig)
@@ -116,76 +127,21 @@ class Config:
     ablations: dict = field(default_factory=dict)
 
 
-def _build(cls, data, where: str):
-    if not isinstance(data, dict):
-        raise ConfigError(f"{where}: expected a mapping, got {data!r}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    kwargs = {}
-    for key, value in data.items():
-        if key not in fields:
-            raise ConfigError(f"{where}.{key}: unknown key (known: {sorted(fields)})")
-        default = getattr(cls(), key)
-        name = f"{where}.{key}"
-        if dataclasses.is_dataclass(default):
-            kwargs[key] = _build(type(default), value, name)
-        elif isinstance(default, tuple):
-            if not isinstance(value, (list, tuple)):
-                raise ConfigError(f"{name}: expected a list, got {value!r}")
-            kwargs[key] = tuple(value)
-        elif isinstance(default, bool):
-            if not isinstance(value, bool):
-                raise ConfigError(f"{name}: expected true/false, got {value!r}")
-            kwargs[key] = value
-        elif isinstance(default, (int, float)):
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ConfigError(f"{name}: expected a number, got {value!r}")
-            if isinstance(default, int) and not isinstance(default, bool) and value != int(value):
-                raise ConfigError(f"{name}: expected an integer, got {value!r}")
-            kwargs[key] = type(default)(value)
-        elif isinstance(default, str):
-            if not isinstance(value, str):
-                raise ConfigError(f"{name}: expected a string, got {value!r}")
-            kwargs[key] = value
-        else:
-            kwargs[key] = value
-    try:
-        return cls(**kwargs)
-    except (ValueError, TypeError) as err:
-        raise ConfigError(f"{where}: {err}") from None
-
-
 def load_config(path, overrides=()) -> Config:
-    path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as err:
-        raise ConfigError(f"{path}: invalid YAML: {err}") from None
-    for item in overrides:
-        if "=" not in item:
-            raise ConfigError(f"--set {item!r}: expected key.sub=value")
-        key, raw = item.split("=", 1)
-        node = data
-        parts = key.split(".")
-        for p in parts[:-1]:
-            node = node.setdefault(p, {})
-        node[parts[-1]] = yaml.safe_load(raw)
-    cfg = _build(Config, data, str(path))
-    for role in ("classifier", "planner", "test"):
-        season = getattr(cfg.domains, role)
-        if season not in SEASONS:
-            raise ConfigError(f"{path}: domains.{role}: unknown season {season!r} (known: {sorted(SEASONS)})")
-    if not isinstance(cfg.ablations, dict):
-        raise ConfigError(f"{path}: ablations: expected a mapping name -> {{section.key: value}}")
+    """Read a YAML config through avr.config (pydantic schema VPRConfig: unknown keys, types,
+    ranges, seasons, obs kinds and every ablation's overrides checked, errors naming the file,
+    line, key and value), apply dotted `overrides` ("task.discount=0.9"), return the Config
+    dataclasses this runner passes on (avr.vpr's SceneConfig, ClassifierConfig, ObsConfig, Costs)."""
+    model = _avr_config.load(path, _avr_config.VPRConfig, overrides)
+    cfg = _avr_config.to_dataclass(model, Config)
     for name, sets in cfg.ablations.items():
         apply_overrides(cfg, sets, f"{path}: ablations.{name}")          # raises on a bad key
-    if cfg.classifier.num_classes != cfg.scene.num_routes:
-        raise ConfigError(f"{path}: classifier.num_classes ({cfg.classifier.num_classes}) must equal "
-                          f"scene.num_routes ({cfg.scene.num_routes})")
     return cfg
 
 
 def apply_overrides(cfg: Config, sets, where: str) -> Config:
-    """cfg with dotted overrides {"section.key": value} applied (sections: ABLATION_SECTIONS)."""
+    """cfg with dotted overrides {"section.key": value} applied (sections: ABLATION_SECTIONS),
+    each section re-validated by its avr.config schema."""
     if not isinstance(sets, dict):
         raise ConfigError(f"{where}: expected a mapping of section.key: value, got {sets!r}")
     by_section: dict = {}
@@ -201,8 +157,10 @@ def apply_overrides(cfg: Config, sets, where: str) -> Config:
         for k in values:
             if k not in merged:
                 raise ConfigError(f"{where}.{section}.{k}: unknown key (known: {sorted(merged)})")
-        data = {**{k: (list(v) if isinstance(v, tuple) else v) for k, v in merged.items()}, **values}
-        out = dataclasses.replace(out, **{section: _build(type(current), data, f"{where}.{section}")})
+        schema = _avr_config.VPRConfig.model_fields[section].annotation
+        data = json.loads(json.dumps({**merged, **values}))
+        model = _avr_config.validate(data, schema, source=where, prefix=section)
+        out = dataclasses.replace(out, **{section: _avr_config.to_dataclass(model, type(current))})
     return out
 
 

@@ -2,6 +2,7 @@
 The VPR / AOR schemas are checked field for field against the experiments' dataclasses and on
 every shipped config file (both loaders must read the same values)."""
 import dataclasses
+import json
 from pathlib import Path
 
 import pytest
@@ -37,15 +38,27 @@ def _as_plain(v):
     return v
 
 
+# The shipped configs as the hand-written YAML-to-dataclass loaders (experiments/vpr.py and
+# experiments/aor_config.py before the swap to avr.config, commit f46cf03) read them; recorded by
+# running those loaders. Sections added since (pure_solver) are checked at their defaults.
+RECORDED = json.loads((REPO / "tests" / "data" / "config_values.json").read_text())
+NEW_SECTIONS = {"pure_solver"}
+
+
 @pytest.mark.parametrize("name", sorted(p.name for p in (REPO / "configs").glob("*.yaml")))
 def test_shipped_configs_load_to_the_same_values(name):
     from experiments import aor_config, vpr
     path = REPO / "configs" / name
     if name.startswith("vpr"):
-        old, new = vpr.load_config(path), C.load(path, C.VPRConfig)
+        old, new, schema = vpr.load_config(path), C.load(path, C.VPRConfig), C.VPRConfig
     else:
-        old, new = aor_config.load_config(path), C.load(path, C.AORConfig)
-    assert C.to_dict(new) == _as_plain(old)
+        old, new, schema = aor_config.load_config(path), C.load(path, C.AORConfig), C.AORConfig
+    assert C.to_dict(new) == _as_plain(old)             # the runner's dataclasses = the schema's
+    ref = RECORDED[name]
+    got = _as_plain(old)
+    for section in NEW_SECTIONS:
+        assert got.pop(section) == C.to_dict(schema.model_fields[section].get_default())
+    assert got == ref
 
 
 def test_errors_name_file_line_key_and_value(tmp_path):
