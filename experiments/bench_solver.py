@@ -71,8 +71,27 @@ def first_time(history, pred):
     return None
 
 
+def parse_sets(items) -> dict:
+    """--set KEY=VALUE (SolverConfig fields) -> {key: value of the field's type}."""
+    import dataclasses
+    from avr.pomdp.solver import SolverConfig
+    fields = {f.name: f for f in dataclasses.fields(SolverConfig)}
+    out = {}
+    for item in items or []:
+        key, sep, text = item.partition("=")
+        if not sep or key not in fields:
+            raise SystemExit(f"--set {item!r}: expected KEY=VALUE with KEY a SolverConfig field "
+                             f"({', '.join(sorted(fields))})")
+        kind = type(getattr(SolverConfig(), key))
+        try:
+            out[key] = (text.lower() in ("1", "true", "yes")) if kind is bool else kind(text)
+        except ValueError:
+            raise SystemExit(f"--set {item!r}: {text!r} is not a {kind.__name__}") from None
+    return out
+
+
 def run_problem(path: Path, ref, timeout: float, seed: int, trials: int, simulate_on: bool,
-                episodes: int) -> dict:
+                episodes: int, overrides: dict | None = None) -> dict:
     import jax
     from avr.pomdp.io import load_model
     from avr.pomdp.solver import solve
@@ -90,12 +109,15 @@ def run_problem(path: Path, ref, timeout: float, seed: int, trials: int, simulat
             log(f"  {path.name}: {rec['time_s']:6.1f} s  lower {rec['lower']:.5f}  "
                 f"upper {rec['upper']:.5f}  alphas {rec['num_alpha']}")
 
-    res = solve(model, timeout=timeout, seed=seed, progress=progress, trials=trials)
+    from avr.pomdp.solver import SolverConfig
+    config = SolverConfig(trials=trials, **(overrides or {}))
+    res = solve(model, config, timeout=timeout, seed=seed, progress=progress)
     row = dict(problem=path.name, load_s=round(load_s, 2), sarsop_lower=lo_ref,
                sarsop_upper=up_ref, avr_lower=res.lower, avr_upper=res.upper,
                solve_s=round(res.time_s, 2), num_alpha=res.num_alpha,
                rel_gap_to_sarsop=(lo_ref - res.lower) / abs(lo_ref),
                within_1pct=bool(res.lower >= target), upper_ge_lower=bool(res.upper >= res.lower),
+               upper_le_sarsop=bool(res.upper <= up_ref),
                t_within_1pct=first_time(res.history, lambda r: r["lower"] >= target),
                t_reach_sarsop=first_time(res.history, lambda r: r["lower"] >= lo_ref),
                rounds=len(res.history) - 1)
@@ -133,9 +155,9 @@ def write_outputs(out: Path, rows: list, meta: dict) -> None:
     (out / "bench_solver.json").write_text(json.dumps(dict(meta=meta, rows=rows), indent=1))
     lines = [f"# avr solver vs SARSOP ({meta['device']}, timeout {meta['timeout']:g} s)", "",
              f"command: `{meta['command']}`", "",
-             "| problem | SARSOP lower / upper | avr lower / upper | within 1% | t(1%) s | "
-             "t(>= SARSOP) s | solve s | alphas | simulated mean [95% CI] | in bounds |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| problem | SARSOP lower / upper | avr lower / upper | within 1% | upper <= SARSOP's | "
+             "t(1%) s | t(>= SARSOP) s | solve s | alphas | simulated mean [95% CI] | in bounds |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         sim = "-"
         if "sim_mean" in r:
@@ -143,6 +165,7 @@ def write_outputs(out: Path, rows: list, meta: dict) -> None:
         lines.append(
             f"| {r['problem']} | {_fmt(r['sarsop_lower'])} / {_fmt(r['sarsop_upper'])} | "
             f"{_fmt(r['avr_lower'])} / {_fmt(r['avr_upper'])} | {_fmt(r['within_1pct'])} | "
+            f"{_fmt(r.get('upper_le_sarsop'))} | "
             f"{_fmt(r['t_within_1pct'], 1)} | {_fmt(r['t_reach_sarsop'], 1)} | "
             f"{_fmt(r['solve_s'], 1)} | {r['num_alpha']} | {sim} | {_fmt(r.get('sim_in_bounds'))} |")
     (out / "bench_solver.md").write_text("\n".join(lines) + "\n")
@@ -164,7 +187,10 @@ def main(argv=None) -> int:
     ap.add_argument("--batch-variants", type=int, default=0,
                     help="also time N Tiger variants in one vmapped call vs one after another "
                          "(experiments.bench_batch, written to OUT/batch; 0: skip)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a SolverConfig field for every solve (repeatable), e.g. saw_rows=32")
     args = ap.parse_args(argv)
+    overrides = parse_sets(args.set)
     if args.batch_variants < 0:
         ap.error(f"--batch-variants must be >= 0, got {args.batch_variants}")
 
@@ -204,7 +230,7 @@ def main(argv=None) -> int:
              f"({platform.node()}, {os.cpu_count()} CPUs)"
     trials = args.trials or solver_mod.SolverConfig().trials
     meta = dict(device=device, devices=[str(d) for d in devices], jax=jax.__version__,
-                timeout=args.timeout, trials=trials, seed=args.seed,
+                timeout=args.timeout, trials=trials, seed=args.seed, overrides=overrides,
                 command="python -m experiments.bench_solver " + " ".join(sys.argv[1:] if argv is None else argv),
                 started=time.strftime("%Y-%m-%d %H:%M:%S"))
     rows = []
@@ -212,7 +238,7 @@ def main(argv=None) -> int:
         log(f"[{i + 1}/{len(files)}] {path.name}: solving (timeout {args.timeout:g} s)")
         try:
             row = run_problem(path, ref[path.name], args.timeout, args.seed, trials,
-                              not args.no_simulate, args.episodes)
+                              not args.no_simulate, args.episodes, overrides)
         except Exception as err:   # one broken reader or problem must not lose the others
             log(f"[{i + 1}/{len(files)}] {path.name}: FAILED: {type(err).__name__}: {err}")
             row = dict(problem=path.name, sarsop_lower=ref[path.name][0],

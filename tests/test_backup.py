@@ -140,3 +140,26 @@ def test_static_actions_need_moves_independent_of_y():
     m2 = make_momdp(nx, model.next_y, p, model.observation, model.reward, model.initial_x,
                     model.initial_y, model.discount)
     assert prepare(m2).static_a == (0,)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_default_sawtooth_covers_every_row_of_the_route_task(seed):
+    """Paper 1's task has A * L = 10 x 13 = 130 successor rows per backup. With the default
+    config every row gets the sawtooth, so the upper Q-values equal the full enumeration's. (A
+    cap at the 32 likeliest rows left the others at b . corner, the value of knowing the route,
+    and the task's upper bound stalled: 49.0 against 31.2 with every row; docs/solver.md.)"""
+    from avr.problems import route_classification
+    model = route_classification(num_routes=4, refine=2, num_images=12, seed=seed)
+    pm = prepare(model)
+    a_n, x_n, y_n = pm.shape[:3]
+    assert a_n * pm.live_n > 64
+    rng = np.random.default_rng(200 + seed)
+    st, ref = random_state(pm, rng, vectors_per_owner=3, points_per_owner=3)
+    cfg = S.SolverConfig()
+    for x in rng.choice(x_n - 1, 3, replace=False):      # grid viewpoints (not the terminal)
+        b = rng.random(y_n) + 0.05
+        b = (b / b.sum()).astype(np.float32)
+        out = S._backup_point(pm, st, np.int32(x), b, False, cfg)
+        q_low, q_up, _ = numpy_backup(model, ref, int(x), b.astype(np.float64))
+        np.testing.assert_allclose(np.asarray(out.q_lower), q_low, rtol=1e-5, atol=1e-4)
+        np.testing.assert_allclose(np.asarray(out.q_upper), q_up, rtol=1e-5, atol=1e-3)

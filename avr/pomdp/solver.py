@@ -89,11 +89,17 @@ class SolverConfig:
     # cost is linear in the number of stored points. Vectors are pruned only when full.
     prune_growth: float = 1.5
     prune_min: int = 64
-    # A backup evaluates the sawtooth at its saw_rows most probable successors (x', o) only,
-    # the cheaper corner interpolation at the others (Hallway: 32 of 105 rows) ...
-    saw_rows: int = 32
-    # ... unless the rows grouped by owner number at most tier_saw_rows: then at every row.
-    tier_saw_rows: int = 64
+    # A backup evaluates the sawtooth at every successor row (x', o) while rows x Y <=
+    # saw_entries (0: always), else at the rows where the corner interpolation b . corner is
+    # loosest (largest b . corner - lower bound), saw_entries / Y of them, and b . corner at the
+    # others. b . corner is a valid upper bound but the value of knowing y, so rows left to it
+    # stay optimistic: capping at the 32 likeliest rows stalled paper 1's task (upper 49.0
+    # against 31.2 with every row, lower 30.7; docs/solver.md). saw_rows > 0 caps the rows too.
+    saw_entries: int = 1 << 16
+    saw_rows: int = 0
+    # Grouped by owner (tiers), the sawtooth runs at every row if they number at most
+    # tier_saw_rows (0: no limit beyond saw_entries).
+    tier_saw_rows: int = 0
     # Upper-bound points kept per owner when capping (0: no limit): owner_points, but no more
     # than owner_point_entries / Y (at least owner_points_min): a sawtooth row costs points x Y.
     owner_points: int = 256
@@ -395,6 +401,16 @@ class Backup(NamedTuple):
     upper_here: Array      # []
 
 
+def _saw_row_cap(cfg: SolverConfig, y_n: int) -> int:
+    """How many successor rows of a backup get the sawtooth (the others b . corner)."""
+    cap = 1 << 30
+    if cfg.saw_entries:
+        cap = max(1, cfg.saw_entries // max(y_n, 1))
+    if cfg.saw_rows:
+        cap = min(cap, cfg.saw_rows)
+    return cap
+
+
 def _reachable_rows(pm: Prepared, x, xp=jnp) -> Array:
     """[A, L] bool (x a scalar; [A, X, L] for x = slice(None)): successor rows (a, l) of x with
     a positive probability from some y. xp = np: on the host (no per-op compilation)."""
@@ -508,16 +524,20 @@ def _backup_point(pm: Prepared, st: SolverState, x: Array, belief: Array, single
     q_low = rb + gamma * lo_succ.sum(axis=-1)
     a_low = jnp.argmax(q_low)
 
-    # Upper bound: sawtooth at the saw_rows heaviest successors (and the node itself), the
-    # corner interpolation b . corner (itself a valid upper bound, the sawtooth only lowers it)
-    # at the others, so that a backup's sawtooth cost does not scale with A * L.
+    # Upper bound: sawtooth at every successor row (and the node itself) up to the row cap,
+    # beyond it at the loosest rows, and the corner interpolation b . corner (itself a valid
+    # upper bound, the sawtooth only lowers it) at the others.
     corner_val = jnp.sum(rows * st.corner[own_all][row_own[:r_n]], -1)      # [R]
-    if tiered and t_rows <= cfg.tier_saw_rows:
+    saw_cap = _saw_row_cap(cfg, y_n)
+    if tiered and t_rows <= saw_cap and (not cfg.tier_saw_rows or t_rows <= cfg.tier_saw_rows):
         saw = _upper_saw_tiers(cfg, st, own_all, rows_pad, tiers)            # [R+2]
         ub_val = corner_val + saw[:r_n]
         ub_here = belief @ st.corner[x] + saw[r_n]
-    elif cfg.saw_rows < r_n:
-        _, top = jax.lax.top_k(psucc.reshape(-1), cfg.saw_rows)             # [SR]
+    elif saw_cap < r_n:
+        # The rows where the corner interpolation can be furthest above the true value.
+        loose = jnp.where(live.reshape(-1), corner_val - jnp.where(
+            jnp.isfinite(lo_val), lo_val, jnp.min(corner_val) - 1.0), -jnp.inf)
+        _, top = jax.lax.top_k(loose, saw_cap)                              # [SR]
         sel = jnp.concatenate([top, jnp.asarray([r_n], top.dtype)])         # [SR+1] (+ node)
         saw = _upper_saw(cfg, st, own_all, rows_all[sel], row_own[sel], single_x)
         ub_val = corner_val.at[top].set(saw[:-1])
