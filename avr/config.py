@@ -646,6 +646,16 @@ class AORSweepExperiment(Frozen):
     base_offset_x: float = 0.0                        # m, added to robot.base (shape axis)
     base_offset_y: float = 0.0
     ik: AORSweepIK = AORSweepIK()
+    # An avr.aor.run arrays file (save_arrays(prepare(cfg), path)): each run then also plans and
+    # evaluates the proposed planner there (avr.aor.run, the plan_* metrics; NaN without it).
+    plan_arrays: str = ""
+
+    @model_validator(mode="after")
+    def _plan_at_the_arrays_base(self):
+        if self.plan_arrays and (self.base_offset_x or self.base_offset_y):
+            raise ValueError("plan_arrays holds the robot terms of the config's own base: "
+                             "base_offset_x / base_offset_y must be 0 with it")
+        return self
 
 
 class SyntheticPDV(Frozen):

@@ -108,6 +108,10 @@ def test_jax_ik_reaches_the_pytorch_kinematics_accuracy_and_moves_with_the_base(
     rel = np.swapaxes(rot, 1, 2) @ views.poses[ok, :3, :3]
     ang = np.degrees(np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1)))
     assert np.all(ang <= ROT_TOL_DEG)
+    print(f"\nJAX DLS IK: {int(ok.sum())} of {len(ok)} viewpoints reached (pk: "
+          f"{int(tab.reachable.sum())}); max position error "
+          f"{1e3 * np.linalg.norm(pos - views.poses[ok, :3, 3], axis=1).max():.4f} mm, max "
+          f"rotation error {ang.max():.4f} deg (C MuJoCo FK)")
     assert np.all(res["q"][ok] >= arm.q_min - 1e-6) and np.all(res["q"][ok] <= arm.q_max + 1e-6)
     np.testing.assert_allclose(res["j_e"][ok], je_ref, rtol=MUJOCO_RTOL)
     np.testing.assert_allclose(res["j_m"][ok], jm_ref, rtol=MUJOCO_RTOL)

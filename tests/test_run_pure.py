@@ -93,7 +93,7 @@ def test_vpr_run_is_pure_and_matches_the_existing_evaluation(vpr_case):
     """run(config, key) twice -> the same metrics; they equal avr.vpr.evaluate.run_tests +
     summarise on the same policy and keys, and a NumPy replay of its traces."""
     from avr.vpr import run as R
-    from avr.vpr.evaluate import run_tests, summarise
+    from avr.vpr.evaluate import hypothesis_starts, run_tests, summarise
     cfg, _, arrays = vpr_case
     key = jax.random.key(7)
     m1 = R.run(cfg, key, arrays)
@@ -108,6 +108,9 @@ def test_vpr_run_is_pure_and_matches_the_existing_evaluation(vpr_case):
     log_pdv = np.asarray(arrays.test_log_pdv)
     for k_h, k_e in R.eval_keys(k_eval, cfg.eval.seeds):
         hyp = R.hypothesis_starts(k_h, arrays.starts, 3, 3.0, LENGTH)
+        # the jnp draw is avr.vpr.evaluate's (NumPy) one, value for value
+        np.testing.assert_array_equal(np.asarray(hyp), hypothesis_starts(
+            k_h, np.asarray(arrays.starts), 3, 3.0, LENGTH))
         res, trace = run_tests(planner, _domain(arrays), arrays.routes, arrays.starts, hyp,
                                jax.random.split(k_e, arrays.starts.shape[0]), method="proposed",
                                route_length=LENGTH, cells=8, max_steps=6)

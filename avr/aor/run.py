@@ -141,6 +141,24 @@ def prepare(config, *, seed: Optional[int] = None, scene: int = 0, obj: int = 0,
     return _PREPARED[key]
 
 
+def save_arrays(arrays: AORArrays, path) -> None:
+    """Write arrays to an .npz (prepare once, where the perception cache is; sweep anywhere)."""
+    data = {f: np.asarray(getattr(arrays, f)) for f in AORArrays.__dataclass_fields__
+            if f != "num_classes"}
+    np.savez_compressed(path, num_classes=np.int64(arrays.num_classes), **data)
+
+
+def load_arrays(path) -> AORArrays:
+    """The AORArrays of `save_arrays`; ValueError naming the file and a missing array."""
+    with np.load(path) as z:
+        names = [f for f in AORArrays.__dataclass_fields__ if f != "num_classes"]
+        missing = [f for f in names + ["num_classes"] if f not in z.files]
+        if missing:
+            raise ValueError(f"{path}: not an avr.aor.run arrays file (missing {missing})")
+        return AORArrays(num_classes=int(z["num_classes"]),
+                         **{f: jnp.asarray(z[f]) for f in names})
+
+
 # ---------------------------------------------------------------------------------------------
 # Planning + evaluation.
 

@@ -10,8 +10,13 @@ the view cost lambda1 J_M / mean J_M + lambda2 J_E / mean J_E (avr.aor.task.view
 
 Metrics: `reachable` (viewpoints), `j_m_mean`, `j_e_mean` (over reachable viewpoints),
 `view_cost_mean`, `view_cost_min`, `best_view` (argmin of the view cost) and `best_view_j_e`.
-The POMDP solve and evaluation of paper 2 are not in this graph yet: they need a batched MOMDP
-solver and a pure `run(config, key)` of experiments/aor.py (docs/sweeps.md, "What is next").
+
+With `plan_arrays` (an avr.aor.run.save_arrays file of one object: observation model, test
+scans, robot terms at the config's base), every run also plans and evaluates paper 2's proposed
+planner in the same graph: avr.aor.run's pure function of (lambda1, lambda2, payload mass, key
+from the run's seed), its metrics prefixed `plan_` (accuracy, belief, steps, torque,
+torque_per_scan, e_loc_cm, e_ori_deg, lower, upper, num_alpha, overflow). Without it those
+columns are NaN (the perception stage is not run by the sweep).
 """
 from __future__ import annotations
 
@@ -23,9 +28,13 @@ import numpy as np
 
 from avr.config import AORConfig, AORSweepExperiment, ConfigError, read_yaml, validate
 
+from avr.aor import run as arun
+
 VMAPPED = ("payload_mass", "lambda_m", "lambda_e")
-METRICS = ("reachable", "j_m_mean", "j_e_mean", "view_cost_mean", "view_cost_min", "best_view",
-           "best_view_j_e")
+ROBOT_METRICS = ("reachable", "j_m_mean", "j_e_mean", "view_cost_mean", "view_cost_min",
+                 "best_view", "best_view_j_e")
+PLAN_METRICS = tuple(f"plan_{k}" for k in arun.METRICS)
+METRICS = ROBOT_METRICS + PLAN_METRICS
 
 
 class Prepared(NamedTuple):
@@ -50,7 +59,22 @@ def _ik_program():
         am, poses, base, starts, 0.0, 0.0, iters=iters), static_argnums=(4,))
 
 
+def _plan(cfg: AORSweepExperiment, acfg: AORConfig, source: str):
+    """(avr.aor.run Structure, AORArrays) of `plan_arrays`, or None."""
+    if not cfg.plan_arrays:
+        return None
+    path = Path(cfg.plan_arrays)
+    if not path.is_file():
+        raise ConfigError(f"{source}: 'plan_arrays' = {cfg.plan_arrays!r}: no such file")
+    try:
+        arrays = arun.load_arrays(path)
+        return arun.structure(acfg, arrays), arrays
+    except ValueError as err:
+        raise ConfigError(f"{source}: 'plan_arrays': {err}") from None
+
+
 def make(cfg: AORSweepExperiment, source: str = "spec") -> Prepared:
+    import jax
     import jax.numpy as jnp
     from avr.aor import viewgrid
     from avr.robot import ingraph, load_panda
@@ -72,18 +96,27 @@ def make(cfg: AORSweepExperiment, source: str = "spec") -> Prepared:
         raise ConfigError(f"{source}: no planning viewpoint is reachable from base {base.tolist()}")
     qs = jnp.where(reachable[:, None], ik["q"], jnp.asarray(starts[0], jnp.float32))
 
+    plan = _plan(cfg, acfg, source)
+
     def run(leaves, seed):
-        del seed                                # deterministic given the leaves
         out = ingraph.terms_at(ingraph.with_payload_mass(am, leaves["payload_mass"]), qs,
                                leaves["lambda_m"], leaves["lambda_e"])
         n = jnp.maximum(reachable.sum(), 1)
         mean = lambda a: jnp.where(reachable, a, 0.0).sum() / n
         cost = jnp.where(reachable, out["view_cost"], jnp.inf)
         best = jnp.argmin(cost)
-        return dict(reachable=reachable.sum().astype(jnp.float32), j_m_mean=mean(out["j_m"]),
-                    j_e_mean=mean(out["j_e"]), view_cost_mean=mean(out["view_cost"]),
-                    view_cost_min=cost[best], best_view=best.astype(jnp.float32),
-                    best_view_j_e=out["j_e"][best])
+        metrics = dict(reachable=reachable.sum().astype(jnp.float32), j_m_mean=mean(out["j_m"]),
+                       j_e_mean=mean(out["j_e"]), view_cost_mean=mean(out["view_cost"]),
+                       view_cost_min=cost[best], best_view=best.astype(jnp.float32),
+                       best_view_j_e=out["j_e"][best])
+        if plan is None:
+            metrics.update({k: jnp.float32(jnp.nan) for k in PLAN_METRICS})
+        else:
+            st, arrays = plan
+            planned, _ = st.raw(arrays, {k: jnp.asarray(leaves[k], jnp.float32) for k in VMAPPED},
+                                jax.random.key(seed))
+            metrics.update({f"plan_{k}": v for k, v in planned.items()})
+        return metrics
     return Prepared(aor=acfg, hand_mass=float(np.asarray(ingraph.payload_mass(am))), run=run)
 
 

@@ -256,6 +256,7 @@ class Structure(NamedTuple):
     steps: int
     fn: object              # jitted pure run: (arrays, leaves {k: []}, key) -> metrics {k: []}
     batched: object         # the same, vmapped over leaves and keys
+    raw: object             # the unjitted function (for a caller's own jit / vmap / sharding)
 
 
 def _momdp(config, image_obs, costs: dict, discount: float):
@@ -268,13 +269,16 @@ def _momdp(config, image_obs, costs: dict, discount: float):
 _STRUCTURES: Dict[tuple, Structure] = {}
 
 
-def structure(config, arrays: VPRArrays, discount: Optional[float] = None) -> Structure:
+def structure(config, arrays: VPRArrays, discount: Optional[float] = None,
+              returns: Optional[tuple] = None) -> Structure:
     """The shared, cost-independent part of a group (built once; cached): the MOMDP's index
     tables, the unit-cost reward bases and the compiled programs. discount: the largest discount
-    of the group (sets the static trial depth and bound iterations; default the config's)."""
+    of the group (sets the static trial depth and bound iterations; default the config's).
+    returns: (episodes, horizon) to add return_mean / return_sem, the discounted return of the
+    greedy policy on the variant MOMDP (avr.pomdp.simulate.episode_returns), to the metrics."""
     from avr.pomdp.bounds import BOUND_MAX_ITERS, prepare as prepare_bounds
     gamma = float(config.task.discount if discount is None else discount)
-    skey = (static_key(config), gamma, _digest(np.asarray(arrays.image_obs)))
+    skey = (static_key(config), gamma, _digest(np.asarray(arrays.image_obs)), returns)
     if skey in _STRUCTURES:
         return _STRUCTURES[skey]
     own = {k: float(getattr(config.costs, k)) for k in COSTS}
@@ -292,10 +296,10 @@ def structure(config, arrays: VPRArrays, discount: Optional[float] = None) -> St
     cap = pure_capacity(scfg, model.num_actions, model.num_x)
     iters = int(max(BOUND_MAX_ITERS, 20.0 / (1.0 - gamma)))
     fn = _make_run(config, model, pm, jnp.asarray(basis, jnp.float32), scfg, cap, iters,
-                   int(s.steps))
+                   int(s.steps), returns)
     st = Structure(model=model, prepared=pm, basis=basis, config=scfg, capacity=cap,
                    bound_iters=iters, steps=int(s.steps), fn=jax.jit(fn),
-                   batched=jax.jit(jax.vmap(fn, in_axes=(None, 0, 0))))
+                   batched=jax.jit(jax.vmap(fn, in_axes=(None, 0, 0))), raw=fn)
     _STRUCTURES[skey] = st
     return st
 
@@ -312,7 +316,8 @@ def eval_keys(key: Array, reps: int):
     return [tuple(jax.random.split(jax.random.fold_in(key, r))) for r in range(reps)]
 
 
-def _make_run(config, model, pm, basis, scfg, capacity, bound_iters: int, steps: int):
+def _make_run(config, model, pm, basis, scfg, capacity, bound_iters: int, steps: int,
+              returns: Optional[tuple] = None):
     from avr.vpr import mht
     from avr.vpr.evaluate import EpisodeDomain, Planner, episode
     sc, ev = config.scene, config.eval
@@ -347,14 +352,21 @@ def _make_run(config, model, pm, basis, scfg, capacity, bound_iters: int, steps:
         cat = {k: jnp.concatenate([o[k] for o in outs]) for k in outs[0]}
         mean = lambda a: jnp.mean(a.astype(jnp.float32))
         obs, travel = mean(cat["n_obs"]), mean(cat["travel"])
-        return dict(success_rate=100.0 * mean(cat["correct"]),
-                    success_rate_belief=100.0 * mean(cat["correct_belief"]),
-                    mean_observations=obs, mean_travel=travel,
-                    illegal_end_rate=100.0 * mean(cat["illegal_end"]),
-                    mean_cost_paper_units=leaves["image_cost"] * obs
-                    + leaves["move_cost"] * travel / (sc.route_length / 8.0),
-                    lower=lower, upper=upper, num_alpha=num.astype(jnp.float32),
-                    overflow=overflow.astype(jnp.float32)), alphas
+        out = dict(success_rate=100.0 * mean(cat["correct"]),
+                   success_rate_belief=100.0 * mean(cat["correct_belief"]),
+                   mean_observations=obs, mean_travel=travel,
+                   illegal_end_rate=100.0 * mean(cat["illegal_end"]),
+                   mean_cost_paper_units=leaves["image_cost"] * obs
+                   + leaves["move_cost"] * travel / (sc.route_length / 8.0),
+                   lower=lower, upper=upper, num_alpha=num.astype(jnp.float32),
+                   overflow=overflow.astype(jnp.float32))
+        if returns is not None:
+            from avr.pomdp.simulate import episode_returns
+            variant = model.replace(reward=p.reward, discount=p.discount)
+            ret = episode_returns(variant, alphas, jax.random.fold_in(k_eval, 1 << 20),
+                                  episodes=int(returns[0]), horizon=int(returns[1]))
+            out.update(return_mean=jnp.mean(ret), return_sem=jnp.std(ret) / np.sqrt(ret.shape[0]))
+        return out, alphas
     return fn
 
 
