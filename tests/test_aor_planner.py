@@ -467,7 +467,7 @@ def test_config_errors_name_the_key(tmp_path):
     from experiments.aor_config import ConfigError, load_config
     bad = tmp_path / "bad.yaml"
     bad.write_text("eval:\n  runz: 5\n")
-    with pytest.raises(ConfigError, match=r"bad.yaml: unknown key 'eval.runz'"):
+    with pytest.raises(ConfigError, match=r"bad.yaml:2: 'eval.runz': unknown key"):
         load_config(bad)
     bad.write_text("classes: [mug, spaceship]\n")
     with pytest.raises(ConfigError, match="spaceship"):

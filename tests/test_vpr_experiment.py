@@ -21,10 +21,10 @@ def test_configs_load_and_bad_keys_are_named(tmp_path):
         assert (cfg.eval.starts, cfg.eval.spacing) == (45, 5) and len(cfg.workspaces) == 3
     bad = tmp_path / "bad.yaml"
     bad.write_text("costs:\n  image_kost: 3\n")
-    with pytest.raises(ConfigError, match=r"bad.yaml.costs.image_kost: unknown key"):
+    with pytest.raises(ConfigError, match=r"bad.yaml:2: 'costs.image_kost': unknown key"):
         load_config(bad)
     bad.write_text("mht:\n  hypotheses: many\n")
-    with pytest.raises(ConfigError, match=r"mht.hypotheses: expected a number"):
+    with pytest.raises(ConfigError, match=r"bad.yaml:2: 'mht.hypotheses' = 'many': Input should be a valid integer"):
         load_config(bad)
     with pytest.raises(ConfigError, match="domains.test: unknown season"):
         load_config(REPO / "configs" / "vpr_small.yaml", ["domains.test=monsoon"])
