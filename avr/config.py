@@ -140,7 +140,7 @@ def _format(err: ValidationError, data, source: str, lines: Dict[str, int], pref
         while probe and probe not in lines and "." in probe:
             probe = probe.rsplit(".", 1)[0]
         if probe in lines:
-            where = f"{source}:{lines[probe]}"
+            where = f"{source}:{lines[probe]}" if lines[probe] else f"{source} (--set)"
         value = _value_at(data, loc or dotted.split(".")) if dotted else None
         shown = f" = {value!r}" if value is not None and e["type"] != "extra_forbidden" else ""
         msg = e["msg"]
@@ -170,6 +170,10 @@ def load(path, model: Type[M], overrides=()) -> M:
     """Read YAML `path`, apply dotted `overrides`, validate against `model`."""
     data, lines = read_yaml(path)
     data = apply_overrides(data, overrides)
+    for text in overrides:                  # a key set on the command line has no file line
+        dotted = ".".join(parse_override(text)[0])
+        lines = {k: v for k, v in lines.items() if k != dotted and not k.startswith(dotted + ".")}
+        lines[dotted] = 0
     return validate(data, model, source=str(path), lines=lines)
 
 

@@ -84,8 +84,10 @@ def test_overrides_and_cross_field_checks(tmp_path):
     path = REPO / "configs" / "aor_small.yaml"
     cfg = C.load(path, C.AORConfig, ["proposed.lambda_m=0.5", "robot.base=[0.1, 0.2, 0.0]"])
     assert cfg.proposed.lambda_m == 0.5 and cfg.robot.base == (0.1, 0.2, 0.0)
-    with pytest.raises(C.ConfigError, match=r"'proposed.lambda_e' = -1"):
-        C.load(path, C.AORConfig, ["proposed.lambda_e=-1"])
+    with pytest.raises(C.ConfigError, match=r"aor_small.yaml \(--set\): 'proposed.lambda_e' = -1"):
+        C.load(path, C.AORConfig, ["proposed.lambda_e=-1"])     # no file line: it came from --set
+    with pytest.raises(C.ConfigError, match=r"aor_small.yaml \(--set\): 'eval.runz': unknown key"):
+        C.load(path, C.AORConfig, ["eval.runz=3"])
     with pytest.raises(C.ConfigError, match=r"wrong_class"):
         C.load(path, C.AORConfig, ["cost.wrong_class=1.0"])
     with pytest.raises(C.ConfigError, match=r"expected KEY=VALUE"):
