@@ -311,3 +311,80 @@ def test_aor_payload_enters_j_e_exactly_as_mjx():
     for m in (0.3, 2.5):
         out = ingraph.terms_at(ingraph.with_payload_mass(am, m), jnp.asarray(qs))
         np.testing.assert_allclose(((g0 + m * g1) ** 2).sum(-1), np.asarray(out["j_e"]), rtol=1e-4)
+
+
+# ---------------------------------------------------------------------------------------------
+# The sweep adapters run these functions.
+
+@pytest.mark.slow
+def test_vpr_sweep_runs_are_avr_vpr_run(tmp_path):
+    """`avr sweep` (experiment vpr) over two costs x two seeds writes avr.vpr.run's metrics."""
+    from avr.config import VPRSweepExperiment
+    from avr.sweep import load_results, load_spec, make_plan, run_sweep, vpr_exp
+    from avr.vpr import run as R
+    small = {k: v for k, v in VPR_BASE.items() if k not in ("workspaces", "pure_solver")}
+    spec_path = tmp_path / "spec.yaml"
+    import yaml
+    spec_path.write_text(yaml.safe_dump(dict(
+        name="t", experiment="vpr", chunk_size=4, seeds=2,
+        base=dict(vpr_config="configs/vpr_small.yaml", vpr=small,
+                  solver=dict(steps=8, trials=4, depth=16), eval=dict(episodes=8, horizon=10)),
+        axes={"image_cost": [1.0, 20.0]})))
+    spec, src = load_spec(spec_path)
+    plan = make_plan(spec, src)
+    run_sweep(plan, tmp_path / "out", progress=False, report=False)
+    rows = load_results(plan, tmp_path / "out")
+    prep = vpr_exp.make(plan.groups[0], src)
+    for row in rows:
+        cfg = prep.vpr.model_copy(update=dict(costs=prep.vpr.costs.model_copy(
+            update=dict(image_cost=float(row["image_cost"])))))
+        ref = R.run(cfg, jax.random.key(int(row["seed"])), prep.arrays)
+        for k in ("success_rate", "mean_observations", "mean_travel"):
+            assert float(row[k]) == pytest.approx(ref[k], rel=1e-6), (row, k)
+        assert float(row["lower"]) == pytest.approx(ref["lower"], rel=BOUND_RTOL, abs=1e-4)
+    assert {r["return_mean"] for r in rows} and all(np.isfinite(float(r["return_mean"])) for r in rows)
+
+
+@pytest.mark.slow
+def test_aor_sweep_plans_from_plan_arrays(tmp_path, aor):
+    """`avr sweep` (experiment aor, plan_arrays) writes avr.aor.run's metrics as plan_*."""
+    from avr.aor import run as R
+    from avr.config import AORSweepExperiment
+    from avr.sweep import aor_exp
+    cfg, arrays = aor
+    path = tmp_path / "arrays.npz"
+    R.save_arrays(arrays, path)
+    again = R.load_arrays(path)
+    for f in ("obs_prob", "gravity1", "test_obs", "hyp_yaw"):
+        np.testing.assert_array_equal(np.asarray(getattr(again, f)), np.asarray(getattr(arrays, f)))
+    over = dict(solver=dict(discount=0.95, lookahead=True), pure_solver=dict(steps=6, trials=4, depth=8),
+                eval=dict(runs=8, horizon=4))
+    exp = validate(dict(aor_config="configs/aor_small.yaml", aor=over, plan_arrays=str(path),
+                        ik=dict(restarts=2, iters=50)), AORSweepExperiment)
+    prep = aor_exp.make(exp)
+    leaves = dict(lambda_m=jnp.float32(0.1), lambda_e=jnp.float32(0.5), payload_mass=jnp.float32(1.5))
+    got = jax.jit(prep.run)(leaves, jnp.int32(3))
+    acfg = aor_exp.aor_config(exp, "t")
+    ref = R.run(acfg, jax.random.key(3), again, leaves=dict(lambda_m=0.1, lambda_e=0.5, payload_mass=1.5))
+    for k, v in ref.items():
+        assert float(got[f"plan_{k}"]) == pytest.approx(v, rel=1e-5, abs=1e-6, nan_ok=True), k
+    with pytest.raises(Exception, match="base_offset"):
+        validate(dict(plan_arrays=str(path), base_offset_x=0.05), AORSweepExperiment)
+
+
+@pytest.mark.slow
+def test_vpr_perception_equals_the_experiments_stage(tmp_path):
+    """avr.vpr.run.perception (render + CNN, cached) gives experiments.vpr.prepare_workspace's
+    PDVs (same images, same training key), and a second call reads them from its cache."""
+    from avr.vpr import run as R
+    from experiments import vpr as exp
+    sets = ["workspaces=[0]", "scene.route_length=24", "scene.num_routes=2",
+            "classifier.num_classes=2", "classifier.epochs=1", f"cache_dir={tmp_path / 'c'}"]
+    cfg = exp.load_config("configs/vpr_small.yaml", sets)
+    pdv = R.perception(cfg, 0)
+    ref = exp.prepare_workspace(cfg, 0, tmp_path)["pdv"]
+    for role in ("planner", "test"):
+        np.testing.assert_allclose(pdv[role], ref[role], rtol=1e-5, atol=1e-6)
+    assert len(list((tmp_path / "c").glob("pdv_ws0_*.npz"))) == 1
+    again = R.perception(cfg, 0)
+    np.testing.assert_array_equal(again["test"], pdv["test"])
