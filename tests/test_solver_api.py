@@ -53,6 +53,28 @@ def test_jit_and_vmap_of_step_agree_with_single_steps():
     assert float(lo) > float(S.bounds_at_start(pm, st, cfg)[0])   # one round improved it
 
 
+def test_trial_depth_limit_starts_at_first_depth_and_doubles_without_overflow():
+    """Round k's trials stop at first_depth * 2^k (capped by the static depth); the limit
+    saturates instead of wrapping around int32 (a wrapped limit stops every trial at depth 1)."""
+    model = corridor()
+    cfg = S.SolverConfig(first_depth=4, depth=64, trials=2)
+    pm, cfg, st = _setup(model, cfg)
+    assert cfg.depth == 64 and int(st.depth_limit) == 4
+    step = jax.jit(S.step, static_argnames="config")
+    key = jax.random.key(0)
+    depths = []
+    for _ in range(3):
+        key, sub = jax.random.split(key)
+        st, info = step(pm, st, sub, config=cfg)
+        depths.append(int(info.depth))
+    # The corridor's doors are far: the first trials run to their limit of 4, 8, 16.
+    assert depths == [4, 8, 16], depths
+    assert int(st.depth_limit) == 32
+    big = st.replace(depth_limit=jnp.asarray(1 << 30, jnp.int32))
+    big, info = step(pm, big, key, config=cfg)
+    assert int(big.depth_limit) == 1 << 30 and int(info.depth) > 16
+
+
 def test_changing_a_config_field_changes_the_round():
     """No silent ignore: trials and explore are read from the config argument, not module state."""
     pm, cfg, st = _setup(tiger())

@@ -59,6 +59,11 @@ class SolverConfig:
     # at least min_depth, enough that discount^T <= horizon_tail, at most max_depth.
     trials: int = 8
     depth: Optional[int] = None
+    # The first round's trials stop at depth first_depth, and the limit doubles every round up
+    # to `depth` (0: `depth` from the start). While the upper bound is still uninformative every
+    # trial runs to the depth limit: on paper 2's task (A = 168, O = 57, Y = 148, discount 0.99,
+    # depth 298) one such round took 85 s, longer than the whole 60-s solve.
+    first_depth: int = 32
     min_depth: int = 64
     max_depth: int = 4096
     horizon_tail: float = 0.05
@@ -183,6 +188,7 @@ class SolverState:
     start_action: Array     # [R] int32 root action leading to the node (root split), else -1
     root_reward: Array      # [A] R(b0, a) of the flat b0 (root split), else 0
     target_gap: Array       # [] the requested precision (trials aim no finer than half of it)
+    depth_limit: Array      # [] int32 trials of the next round stop at this depth (<= depth)
     improve_tol: Array      # [] a backup is stored if it improves its bound by more than this
 
     @property
@@ -764,7 +770,7 @@ def _round(pm: Prepared, st: SolverState, key: Array, start_p: Array, eps: Array
         t_new = jnp.where(fwd, t + 1, t)
         # Switch to the backward phase when every trial has stopped or the depth limit is hit;
         # finish when the backward phase has backed up depth 0.
-        go_back = fwd & ((t_new >= depth) | ~jnp.any(active))
+        go_back = fwd & ((t_new >= depth) | (t_new >= c.state.depth_limit) | ~jnp.any(active))
         phase = jnp.where(go_back, 1, jnp.where(~fwd & (t <= 0), 2, c.phase))
         t_end = jnp.where(go_back, t_new, c.t_end)
         return _Trials(phase=phase, t=t_new, t_end=t_end, x=jnp.where(fwd, nx, c.x),
@@ -790,6 +796,7 @@ def step(prepared: Prepared, state: SolverState, key: Array,
     start_p = _start_probs(prepared, state, config, lo_r, up_r, q_lo, q_up)
     eps = jnp.maximum(config.kappa * (upper - lower), 0.5 * state.target_gap).astype(jnp.float32)
     state, depth = _round(prepared, state, key, start_p, eps, config)
+    state = state.replace(depth_limit=2 * jnp.minimum(state.depth_limit, _NO_DEPTH_LIMIT // 2))
     return state, StepInfo(lower=lower, upper=upper, depth=depth, num_lower=state.num_lower,
                            num_upper=state.num_upper)
 
@@ -933,6 +940,13 @@ def _improve_tol(config: SolverConfig, prepared: Prepared) -> Array:
     return (config.improve_rtol * (jnp.max(r) - jnp.min(r) + 1e-6) * horizon).astype(jnp.float32)
 
 
+_NO_DEPTH_LIMIT = 1 << 30
+
+
+def _first_depth(config: SolverConfig) -> Array:
+    return jnp.asarray(config.first_depth or _NO_DEPTH_LIMIT, jnp.int32)
+
+
 def init(prepared: Prepared, config: SolverConfig = SolverConfig(), *, blind=None, corner=None,
          starts: Optional[Starts] = None, capacity=None, precision=1e-3) -> SolverState:
     """A fresh solver state: the blind-policy vectors (not pointwise dominated) per owner and an
@@ -965,6 +979,7 @@ def init(prepared: Prepared, config: SolverConfig = SolverConfig(), *, blind=Non
                        start_action=jnp.asarray(starts.action, jnp.int32),
                        root_reward=jnp.asarray(starts.root_reward, jnp.float32),
                        target_gap=jnp.asarray(precision, jnp.float32),
+                       depth_limit=_first_depth(config),
                        improve_tol=_improve_tol(config, prepared))
 
 
@@ -1579,6 +1594,7 @@ def _solve(model, config: SolverConfig, key, timeout, precision, progress,
     lower, upper = (float(v) for v in first)
     pruned_at = pruned_pts = config.prune_min
     round_times, compile_times, compiled = [], [], {}
+    round_growth = 1.0
     while True:
         now = time.perf_counter() - start
         rec = dict(time_s=now, lower=lower, upper=upper, num_alpha=int(st.num_lower),
@@ -1601,7 +1617,8 @@ def _solve(model, config: SolverConfig, key, timeout, precision, progress,
         # the last round's run time, plus the last compilation when the buffers grew).
         shapes = (st.lower_values.shape, st.upper_beliefs.shape, st.lower_index.shape,
                   st.upper_index.shape)
-        if round_times and now + round_times[-1] + \
+        # A round that stopped at its depth limit is followed by one with twice the limit.
+        if round_times and now + round_growth * round_times[-1] + \
                 (compile_times[-1] if shapes not in compiled else 0.0) > timeout:
             break
         key, sub = jax.random.split(key)
@@ -1620,17 +1637,19 @@ def _solve(model, config: SolverConfig, key, timeout, precision, progress,
             compiled[shapes] = _COMPILED[sig]
             compile_times.append(time.perf_counter() - t_compile)
         t_round = time.perf_counter()
+        limit = int(st.depth_limit)
         if not round_times:   # the first round's cost is unknown: run it on a copy, with a deadline
             fresh = jax.tree_util.tree_map(jnp.copy, st)
             limit = deadline + 0.05 * timeout if time.perf_counter() < deadline else grace_until
             out = _before(limit, lambda: jax.block_until_ready(compiled[shapes](pm, fresh, sub)))
             if out is None:
                 break
-            st = out[0]
+            st, info = out
         else:
-            st, _ = compiled[shapes](pm, st, sub)
+            st, info = compiled[shapes](pm, st, sub)
         lower, upper = (float(v) for v in _bounds_jit(pm, st, config=config))
         round_times.append(time.perf_counter() - t_round)
+        round_growth = 2.0 if int(info.depth) >= limit and limit < config.depth else 1.0
 
     if os.environ.get("AVR_SOLVER_DEBUG"):
         print(f"solver: compile {[round(t, 2) for t in compile_times]} s, rounds "
@@ -1692,7 +1711,8 @@ def _host_init(pm: Prepared, config: SolverConfig, blind: np.ndarray, corner: np
         start_weight=j(np.asarray(starts.weight, np.float32)),
         start_action=j(np.asarray(starts.action, np.int32)),
         root_reward=j(np.asarray(starts.root_reward, np.float32)),
-        target_gap=j(np.float32(precision)), improve_tol=_improve_tol(config, pm))
+        target_gap=j(np.float32(precision)), depth_limit=_first_depth(config),
+        improve_tol=_improve_tol(config, pm))
     return with_contents(template, vec, pts, capacity)
 
 
