@@ -1,7 +1,7 @@
 """solve_batch on many variants of one task against `solve` run on them one after another.
 
     python -m experiments.bench_batch --out DIR [--task vpr|rocksample|both] [--variants 256]
-        [--steps 60] [--sequential 8] [--seq-timeout 30]
+        [--steps 16] [--sequential 8] [--seq-timeout 30] [--cache-dir DIR]
 
 Tasks:
   vpr         paper 1's task (avr.vpr.task.build_momdp, refine 2: X = 18, Y = 4 route classes,
@@ -9,12 +9,15 @@ Tasks:
               needs the CNN) and variants image cost C_b x move cost C_l x discount;
   rocksample  ../shared/benchmarks/RockSample_4_4.pomdp with variants reward scale x discount x
               sensor sharpness (observation probabilities raised to a power and renormalised).
-For each task: one `solve_batch` call on all variants (compilation included), then `solve(variant,
-timeout=--seq-timeout)` on the first `--sequential` variants one after another. Reports, per
-task, the batch time, the measured sequential time per variant and the sequential total for all
-variants extrapolated from it (labelled as such when --sequential < --variants), the ratio, and
-for the variants solved both ways the worst relative lower-bound difference. Writes
-DIR/bench_batch.{json,md}.
+For each task: one `solve_batch` call on all variants (setup and compilation included; both
+reported apart), then `solve(variant, timeout=--seq-timeout)` with the same precision target on
+`--sequential` variants evenly spaced over the list (all of them when it is >= --variants) one
+after another in the same process. Reports, per task, the batch time, the measured sequential
+time per variant and the sequential total for all variants (extrapolated from the measured mean,
+and labelled so, when fewer were measured), the ratio, and for the variants solved both ways the
+relative lower-bound difference (batch - solve) / |solve| (worst shortfall, worst excess, count
+within 1%). Writes DIR/bench_batch.{json,md}. --cache-dir: JAX's persistent compilation cache
+(default .cache/jax; give a fresh directory for a cold run in which both sides compile).
 """
 from __future__ import annotations
 
@@ -79,34 +82,46 @@ def run_task(name, models, params, args):
     from avr.pomdp.batch import solve_batch
     from avr.pomdp.solver import SolverConfig, solve
     cfg = SolverConfig(trials=args.trials, depth=args.depth)
-    cap = (args.vectors, 2 * args.vectors)
-    _log(f"{name}: solve_batch on {len(models)} variants, {args.steps} steps, {cfg.trials} "
-         f"trials of depth {cfg.depth}, capacity {cap}")
+    cap = None if not args.vectors else (args.vectors, 2 * args.vectors)
+    _log(f"{name}: solve_batch on {len(models)} variants, at most {args.steps} rounds of "
+         f"{cfg.trials} trials of depth {cfg.depth}, capacity {cap or 'default'}, precision "
+         f"{args.precision}")
     t0 = time.perf_counter()
     res = solve_batch(models, cfg, jax.random.key(args.seed), steps=args.steps,
                       precision=args.precision, capacity=cap)
     t_batch = time.perf_counter() - t0
-    _log(f"{name}: batch {t_batch:.1f} s; gap mean {np.mean(res.upper - res.lower):.4g}, "
+    _log(f"{name}: batch {t_batch:.1f} s (setup {res.setup_s:.1f}, compile {res.compile_s:.1f}, "
+         f"{res.rounds} rounds); gap mean {np.mean(res.upper - res.lower):.4g}, "
          f"max {np.max(res.upper - res.lower):.4g}")
+    n = len(models)
+    k = min(args.sequential, n)
+    order = sorted(set(np.linspace(0, n - 1, k).round().astype(int).tolist())) if k else []
     seq = []
     t_seq = 0.0
-    for i in range(min(args.sequential, len(models))):
+    for i in order:
         r = solve(models[i], timeout=args.seq_timeout, precision=args.precision)
         t_seq += r.time_s
-        seq.append(dict(i=i, lower=r.lower, upper=r.upper, time_s=r.time_s))
+        seq.append(dict(i=i, lower=r.lower, upper=r.upper, time_s=r.time_s,
+                        rounds=len(r.history) - 1))
         _log(f"{name}: solve #{i} {r.time_s:.1f} s  {r.lower:.4f} / {r.upper:.4f}   "
              f"batch {res.lower[i]:.4f} / {res.upper[i]:.4f}")
     n_seq = len(seq)
     per = t_seq / max(n_seq, 1)
-    total = per * len(models)
-    rel = [abs(res.lower[s["i"]] - s["lower"]) / max(abs(s["lower"]), 1e-9) for s in seq]
-    return dict(task=name, variants=len(models), steps=args.steps, batch_s=round(t_batch, 2),
-                sequential_measured=n_seq, sequential_s_measured=round(t_seq, 2),
-                sequential_s_per_variant=round(per, 2),
-                sequential_s_all=round(total, 1), extrapolated=n_seq < len(models),
+    total = per * n
+    rel = [float((res.lower[s["i"]] - s["lower"]) / max(abs(s["lower"]), 1e-9)) for s in seq]
+    return dict(task=name, variants=n, steps=args.steps, rounds=res.rounds,
+                trials=cfg.trials, depth=cfg.depth, precision=args.precision,
+                batch_s=round(t_batch, 2), batch_setup_s=round(res.setup_s, 2),
+                batch_compile_s=round(res.compile_s, 2),
+                sequential_measured=n_seq, sequential_indices=order,
+                sequential_s_measured=round(t_seq, 2), sequential_s_per_variant=round(per, 2),
+                sequential_s_all=round(total, 1), extrapolated=n_seq < n,
                 ratio=round(total / t_batch, 2),
-                worst_rel_lower_diff=round(float(max(rel)) if rel else float("nan"), 5),
-                batch_lower_minus_solve=[round(float(res.lower[s["i"]] - s["lower"]), 5) for s in seq],
+                worst_rel_lower_shortfall=round(-min(min(rel), 0.0), 6) if rel else None,
+                worst_rel_lower_excess=round(max(max(rel), 0.0), 6) if rel else None,
+                within_1pct_or_above=sum(r >= -0.01 for r in rel),
+                within_1pct=sum(abs(r) <= 0.01 for r in rel),
+                rel_lower_diff=[round(r, 6) for r in rel],
                 upper_ge_lower=bool(np.all(res.upper >= res.lower - 1e-4)),
                 gap_mean=float(np.mean(res.upper - res.lower)),
                 gap_max=float(np.max(res.upper - res.lower)),
@@ -119,17 +134,20 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--task", choices=["vpr", "rocksample", "both"], default="both")
     ap.add_argument("--variants", type=int, default=0, help="0: 256 for vpr, 64 for rocksample")
-    ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--steps", type=int, default=16, help="most rounds of the batch")
     ap.add_argument("--sequential", type=int, default=8)
     ap.add_argument("--trials", type=int, default=4, help="trials per step and variant")
     ap.add_argument("--depth", type=int, default=32, help="trial depth (both tasks end early)")
-    ap.add_argument("--vectors", type=int, default=1024, help="vector capacity (points: 2x)")
+    ap.add_argument("--vectors", type=int, default=0,
+                    help="vector capacity (points: 2x); 0: solve_batch's default")
     ap.add_argument("--seq-timeout", type=float, default=30.0)
     ap.add_argument("--precision", type=float, default=1e-3)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--cache-dir", type=Path, default=None,
+                    help="persistent compilation cache (default .cache/jax)")
     args = ap.parse_args(argv)
-    if not jax.config.jax_compilation_cache_dir:
-        jax.config.update("jax_compilation_cache_dir", str(REPO / ".cache" / "jax"))
+    if args.cache_dir is not None or not jax.config.jax_compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", str(args.cache_dir or REPO / ".cache" / "jax"))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     args.out.mkdir(parents=True, exist_ok=True)
     device = f"{jax.devices()[0].platform}: {jax.devices()[0].device_kind} x{len(jax.devices())}"
@@ -140,19 +158,27 @@ def main(argv=None) -> int:
         n = args.variants or (256 if t == "vpr" else 64)
         models, params = vpr_variants(n) if t == "vpr" else rocksample_variants(n)
         rows.append(run_task(t, models, params, args))
-    meta = dict(device=device, load=os.getloadavg(), command="python -m experiments.bench_batch " +
+    meta = dict(device=device, load=os.getloadavg(), cpus=sorted(os.sched_getaffinity(0)),
+                date=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+                cache_dir=str(jax.config.jax_compilation_cache_dir),
+                command="python -m experiments.bench_batch " +
                 " ".join(argv if argv is not None else sys.argv[1:]))
     (args.out / "bench_batch.json").write_text(json.dumps(dict(meta=meta, rows=rows), indent=1))
-    md = [f"device: {device}; load average at the end {meta['load'][0]:.1f}", "",
-          "| task | variants | steps | solve_batch s | solve() measured (n, s) | solve() s per "
-          "variant | one after another, all variants s | ratio | worst rel. lower diff | upper >= lower |",
-          "|---|---|---|---|---|---|---|---|---|---|"]
+    md = [f"device: {device}; cpus {meta['cpus']}; load average at the end {meta['load'][0]:.1f}; "
+          f"{meta['date']}", "",
+          "| task | variants | rounds | solve_batch s (setup, compile) | solve() measured (n, s) | "
+          "solve() s per variant | one after another, all variants s | ratio | lower within 1% "
+          "(or above) | worst rel. shortfall / excess | upper >= lower | gap mean / max |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         ext = " (extrapolated)" if r["extrapolated"] else ""
-        md.append(f"| {r['task']} | {r['variants']} | {r['steps']} | {r['batch_s']} | "
+        md.append(f"| {r['task']} | {r['variants']} | {r['rounds']} | {r['batch_s']} "
+                  f"({r['batch_setup_s']}, {r['batch_compile_s']}) | "
                   f"{r['sequential_measured']}, {r['sequential_s_measured']} | "
                   f"{r['sequential_s_per_variant']} | {r['sequential_s_all']}{ext} | "
-                  f"{r['ratio']}x | {r['worst_rel_lower_diff']} | {r['upper_ge_lower']} |")
+                  f"{r['ratio']}x | {r['within_1pct_or_above']} of {r['sequential_measured']} | "
+                  f"{r['worst_rel_lower_shortfall']} / {r['worst_rel_lower_excess']} | "
+                  f"{r['upper_ge_lower']} | {r['gap_mean']:.3g} / {r['gap_max']:.3g} |")
     (args.out / "bench_batch.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
     return 0

@@ -18,7 +18,7 @@ import pytest
 from avr.pomdp import batch
 from avr.pomdp.batch import solve_batch
 from avr.pomdp.model import ModelError, make_momdp, make_pomdp
-from avr.pomdp.solver import SolverConfig, init, step
+from avr.pomdp.solver import SolverConfig, bounds_at_start, init, step
 from test_solver import exact_vi, momdp_as_pomdp, random_momdp, random_pomdp, vi_error
 
 REPO = Path(__file__).resolve().parents[1]
@@ -87,10 +87,11 @@ def _variant(tree, axes, i):
 
 
 @pytest.mark.parametrize("kind", ["pomdp", "momdp"])
-def test_batched_step_is_solver_step_per_variant(kind):
-    """`batched_step` (the round's loop outside the vmap, finished variants masked) gives each
-    variant exactly what `solver.step` gives it alone, and leaves a variant with run=False
-    untouched. Reference: `step` on the variant alone (its own while_loop)."""
+def test_drive_is_solver_step_per_variant(kind):
+    """`drive` (the trial loop outside the vmap, each variant starting its next round when its
+    last one ends, finished variants masked) gives each variant exactly what `solver.step`
+    gives it alone, round after round. Reference: `step` on the variant alone (its own
+    while_loop), with round r's key fold_in(base[i], r); buffers large enough not to fill."""
     if kind == "pomdp":
         models = pomdp_variants()
     else:
@@ -102,46 +103,44 @@ def test_batched_step_is_solver_step_per_variant(kind):
     pm = batch.prepare_batch(momdps)
     axes = batch.batch_axes(pm)
     blind, corner = batch._batched_bounds(pm, axes)
-    m_n = len(models)
-    states = jax.vmap(lambda p, b, c: init(p, CFG, blind=b, corner=c, capacity=CAP),
+    m_n, rounds, cap = len(models), 4, (1024, 2048)
+    states = jax.vmap(lambda p, b, c: init(p, CFG, blind=b, corner=c, capacity=cap),
                       in_axes=(axes, 0, 0))(pm, blind, corner)
-    ref = [_variant(states, None, i) for i in range(m_n)]
-    run = np.array([True, False, True])
+    base_keys = jax.random.split(jax.random.key(3), m_n)
+    got, lower, upper, done = jax.jit(batch.drive, static_argnames=("config", "capacity"))(
+        pm, states, base_keys, rounds, np.float32(-1.0), config=CFG, capacity=cap)
+    assert done.tolist() == [rounds] * m_n
     step_jit = jax.jit(step, static_argnames="config")
-    for r in range(4):
-        keys = jax.random.split(jax.random.key(r), m_n)
-        before = states
-        states, lower, upper, depth = jax.jit(batch.batched_step, static_argnames="config")(
-            pm, states, keys, run, config=CFG)
-        for i in range(m_n):
-            if not run[i]:   # untouched
-                for a, b in zip(jax.tree_util.tree_leaves(_variant(states, None, i)),
-                                jax.tree_util.tree_leaves(_variant(before, None, i))):
-                    np.testing.assert_array_equal(a, b)
-                continue
-            ref[i], info = step_jit(_variant(pm, axes, i), ref[i], keys[i], config=CFG)
-            got = _variant(states, None, i)
-            assert int(got.num_lower) == int(ref[i].num_lower) > 0
-            assert int(got.num_upper) == int(ref[i].num_upper)
-            assert int(depth[i]) == int(info.depth)
-            np.testing.assert_allclose(lower[i], info.lower, rtol=1e-5, atol=1e-5)
-            np.testing.assert_allclose(upper[i], info.upper, rtol=1e-5, atol=1e-5)
-            n, u = int(got.num_lower), int(got.num_upper)
-            np.testing.assert_allclose(got.lower_values[:n], ref[i].lower_values[:n], rtol=1e-5, atol=1e-5)
-            np.testing.assert_array_equal(got.lower_action[:n], ref[i].lower_action[:n])
-            np.testing.assert_array_equal(got.lower_children[:n], ref[i].lower_children[:n])
-            np.testing.assert_allclose(got.upper_values[:u], ref[i].upper_values[:u], rtol=1e-5, atol=1e-5)
+    bounds_jit = jax.jit(bounds_at_start, static_argnames="config")
+    for i in range(m_n):
+        pm_i, ref = _variant(pm, axes, i), _variant(states, None, i)
+        for r in range(rounds):
+            ref, _ = step_jit(pm_i, ref, jax.random.fold_in(base_keys[i], r), config=CFG)
+        g = _variant(got, None, i)
+        n, u = int(g.num_lower), int(g.num_upper)
+        assert n == int(ref.num_lower) > 0
+        assert u == int(ref.num_upper)
+        np.testing.assert_allclose(g.lower_values[:n], ref.lower_values[:n], rtol=1e-5, atol=1e-5)
+        np.testing.assert_array_equal(g.lower_action[:n], ref.lower_action[:n])
+        np.testing.assert_array_equal(g.lower_children[:n], ref.lower_children[:n])
+        np.testing.assert_allclose(g.upper_values[:u], ref.upper_values[:u], rtol=1e-5, atol=1e-5)
+        for a, b in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(ref)):
+            assert np.shape(a) == np.shape(b)
+        if hasattr(ref, "depth_limit"):
+            assert int(g.depth_limit) == int(ref.depth_limit)
+        lo, up = bounds_jit(pm_i, ref, config=CFG)
+        np.testing.assert_allclose([lower[i], upper[i]], [lo, up], rtol=1e-5, atol=1e-5)
 
 
 def test_stops_early_when_every_gap_closes():
     """With a loose precision the loop ends before `steps` (rounds < steps) and every gap is
-    within it; with precision 0 it runs all the rounds asked for."""
+    within it; with a negative precision (no gap is ever within it) it runs every round."""
     models = pomdp_variants()
     loose = solve_batch(models, CFG, jax.random.key(0), steps=200, capacity=CAP, precision=0.05)
-    assert loose.rounds < 200
+    assert np.all(loose.rounds < 200)
     assert np.all(loose.upper - loose.lower <= 0.05 + 1e-6)
-    tight = solve_batch(models, CFG, jax.random.key(0), steps=6, capacity=CAP, precision=0.0)
-    assert tight.rounds == 6
+    tight = solve_batch(models, CFG, jax.random.key(0), steps=6, capacity=CAP, precision=-1.0)
+    assert tight.rounds.tolist() == [6] * len(models)
 
 
 def test_rejects_variants_of_different_structure():

@@ -28,7 +28,7 @@ import dataclasses
 import time
 from dataclasses import dataclass
 from functools import partial
-from typing import Optional, Sequence
+from typing import NamedTuple, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -39,11 +39,15 @@ from avr.pomdp.bounds import (BOUND_MAX_ITERS, Prepared, batch_axes, bound_itera
 from avr.pomdp.model import AlphaVectors, MOMDP, POMDP, ModelError, as_momdp
 from avr.pomdp.solver import (SolverConfig, SolverState, _Reduction, _Trials, _backup_point,
                               _blocks_pay, _dedupe, _insert_points, _insert_vectors, _resolve,
-                              _root_values, _start_probs, _start_values, _to_flat_vectors,
+                              _root_values, _signature, _start_probs, _start_values,
+                              _to_flat_vectors,
                               blocks_to_momdp, bounds_at_start, compact, export, init,
                               observed_blocks, step, trial_depth)
 
 Array = jax.Array
+# solver.step's round stops its trials at state.depth_limit (doubled after each round) where the
+# solver has that leaf; the batched round below does the same.
+_DEPTH_LIMIT = "depth_limit" in {f.name for f in dataclasses.fields(SolverState)}
 
 
 @dataclass(frozen=True)
@@ -56,7 +60,9 @@ class BatchResult:
     steps: int            # the most rounds asked for
     prepared: Prepared    # stacked (float leaves [M, ...])
     state: SolverState    # stacked final states ([M, ...])
-    rounds: int = 0       # rounds run (fewer than steps when every variant's gap closed first)
+    rounds: np.ndarray = None  # [M] rounds each variant ran (< steps once its gap closed)
+    setup_s: float = 0.0  # of time_s: reduction, index tables, blind / FIB bounds
+    compile_s: float = 0.0  # of time_s: tracing and compiling the in-graph loop (0 when reused)
 
 
 def _unstack(models):
@@ -199,7 +205,10 @@ def _trial_step(pm: Prepared, eps_t: Array, c: _Trials, cfg: SolverConfig) -> _T
     path_b = c.path_beliefs.at[t_safe].set(jnp.where(fwd, bin_, c.path_beliefs[t_safe]))
     path_v = c.path_active.at[t_safe].set(jnp.where(fwd, c.active, c.path_active[t_safe]))
     t_new = jnp.where(fwd, t + 1, t)
-    go_back = fwd & ((t_new >= depth) | ~jnp.any(active))
+    stop = (t_new >= depth) | ~jnp.any(active)
+    if _DEPTH_LIMIT:
+        stop = stop | (t_new >= c.state.depth_limit)
+    go_back = fwd & stop
     phase = jnp.where(go_back, 1, jnp.where(~fwd & (t <= 0), 2, c.phase))
     return _Trials(phase=jnp.where(running, phase, c.phase).astype(jnp.int32),
                    t=jnp.where(running, t_new, c.t),
@@ -208,58 +217,108 @@ def _trial_step(pm: Prepared, eps_t: Array, c: _Trials, cfg: SolverConfig) -> _T
                    path_x=path_x, path_beliefs=path_b, path_active=path_v, key=key, state=st)
 
 
-def batched_step(pm: Prepared, states: SolverState, keys: Array, run: Array,
-                 config: SolverConfig):
-    """One round of every variant whose `run` [M] is set (the others are left unchanged), with
-    the round's loop outside the vmap. Per variant the same as `solver.step(pm_i, state_i,
-    keys[i], config)`. Traceable; config must be resolved (config.depth set).
-    -> (states, lower [M], upper [M] at b0 before the round, depth [M])."""
+class _Drive(NamedTuple):
+    """The carry of `drive`: every variant's round in progress and its round count."""
+    trials: _Trials     # batched [M, ...]; phase 2: no round in progress
+    eps_t: Array        # [M, B]
+    rounds: Array       # [M] int32 rounds started
+    run: Array          # [M] bool: may start another round (rounds < steps, gap > precision)
+    lower: Array        # [M] bound at b0 at the start of the latest round
+    upper: Array        # [M]
+    base: Array         # [M] keys: round r of variant i uses fold_in(base[i], r)
+
+
+def _restart(pm: Prepared, d_i, steps: Array, precision: Array, cfg: SolverConfig):
+    """One variant: if its round is done and it may go on, start the next round (the depth
+    limit doubles after a round, as in solver.step); else leave it as it is."""
+    c, eps_t, rounds, run, lower, upper, base = d_i
+    st = c.state
+    idle = c.phase == 2
+    if _DEPTH_LIMIT:   # the round that just finished doubles the limit (as solver.step)
+        dl = st.depth_limit
+        st = st.replace(depth_limit=jnp.where(idle & (rounds > 0) & run,
+                                              jnp.minimum(2 * dl, 1 << 30), dl))
+    new, eps_new, lo, up = _round_start(pm, st, jax.random.fold_in(base, rounds), True, cfg)
+    go = idle & run & (rounds < steps) & (up - lo > precision)
+    pick = lambda a, b: jnp.where(go, a, b)
+    small = lambda a, b: jax.tree_util.tree_map(pick, a, b)
+    c = _Trials(*[st if f == "state" else small(getattr(new, f), getattr(c, f))
+                  for f in _Trials._fields])
+    seen = idle & run
+    return _Drive(trials=c, eps_t=pick(eps_new, eps_t), rounds=rounds + go.astype(jnp.int32),
+                  run=run & ~(seen & ~go), lower=jnp.where(seen, lo, lower),
+                  upper=jnp.where(seen, up, upper), base=base)
+
+
+def drive(pm: Prepared, states: SolverState, base: Array, steps: Array, precision: Array,
+          config: SolverConfig, capacity):
+    """Up to `steps` rounds of every variant, each variant starting its next round as soon as
+    its last one ends (no variant waits for the slowest trial of the batch), until it has run
+    `steps` rounds or its gap at b0 is within precision. Round r of variant i is
+    `solver.step(pm_i, state_i, fold_in(base[i], r), config)` exactly, as long as no buffer
+    fills; a full buffer is compacted in-graph (`solver.compact`) between trial steps.
+    Traceable; config resolved. -> (states, lower [M], upper [M] at b0, rounds [M])."""
     axes = batch_axes(pm)
-    c, eps_t, lower, upper = jax.vmap(lambda p, s, k, r: _round_start(p, s, k, r, config),
-                                      in_axes=(axes, 0, 0, 0))(pm, states, keys, run)
+    m_n = base.shape[0]
+    n_cap, u_cap = capacity
+    trials = config.trials
+    idle, eps0, lo0, up0 = jax.vmap(lambda p, s, k: _round_start(p, s, k, False, config),
+                                    in_axes=(axes, 0, 0))(pm, states, base)
+    d = _Drive(trials=idle, eps_t=eps0, rounds=jnp.zeros(m_n, jnp.int32),
+               run=jnp.ones(m_n, bool), lower=lo0, upper=up0, base=base)
+    restart = jax.vmap(lambda p, di: _restart(p, di, steps, precision, config),
+                       in_axes=(axes, 0))
     one = jax.vmap(lambda p, e, cc: _trial_step(p, e, cc, config), in_axes=(axes, 0, 0))
-    c = jax.lax.while_loop(lambda cc: jnp.any(cc.phase < 2), lambda cc: one(pm, eps_t, cc), c)
-    return c.state, lower, upper, c.t_end
+
+    def full_of(st):   # no room for one more trial step (B insertions of each kind)
+        return (st.num_lower + trials > config.fill_ratio * n_cap) | \
+            (st.num_upper + trials > config.fill_ratio * u_cap) | st.overflow
+
+    def prune(st):
+        full = full_of(st)
+
+        def go(s):
+            pruned = jax.vmap(lambda x: compact(x, config))(s)
+            pick = lambda a, b: jnp.where(full.reshape((m_n,) + (1,) * (a.ndim - 1)), a, b)
+            return jax.tree_util.tree_map(pick, pruned, s)
+        return jax.lax.cond(jnp.any(full), go, lambda s: s, st)
+
+    more = lambda d: jnp.any(d.trials.phase < 2) | jnp.any(
+        d.run & (d.rounds < steps) & (d.upper - d.lower > precision))
+
+    def trial_steps(carry):
+        d, stuck = carry
+        d = restart(pm, d)
+        return d._replace(trials=one(pm, d.eps_t, d.trials)), stuck
+
+    def epoch(d):
+        # Buffers are compacted between epochs, not inside the trial loop: a lax.cond there
+        # would copy every variant's buffers on each trial step. A variant that compaction
+        # cannot free is "stuck": it goes on dropping insertions (bounds stay valid).
+        st = prune(d.trials.state)
+        d = d._replace(trials=d.trials._replace(state=st))
+        go_on = lambda c: more(c[0]) & ~jnp.any(full_of(c[0].trials.state) & ~c[1])
+        return jax.lax.while_loop(go_on, trial_steps, (d, full_of(st)))[0]
+
+    d = jax.lax.while_loop(more, epoch, restart(pm, d))
+    states = d.trials.state
+    if _DEPTH_LIMIT:   # a last round not yet seen by `_restart` doubles the limit too
+        dl = states.depth_limit
+        states = states.replace(depth_limit=jnp.where(d.run & (d.rounds > 0),
+                                                      jnp.minimum(2 * dl, 1 << 30), dl))
+    lower, upper = jax.vmap(lambda p, s: bounds_at_start(p, s, config), in_axes=(axes, 0))(pm, states)
+    return states, lower, upper, d.rounds
 
 
-@partial(jax.jit, static_argnames=("config", "steps", "capacity"))
-def _run(pm: Prepared, blind: Array, corner: Array, key: Array, precision: Array, *,
-         config: SolverConfig, steps: int, capacity):
-    """init, then up to `steps` rounds of `batched_step` (stopping early once every variant's
-    gap at b0 is within precision; converged variants skip their rounds), with in-graph
-    compaction of full buffers; -> (states [M, ...], lower [M], upper [M], rounds [])."""
+@partial(jax.jit, static_argnames=("config", "capacity"))
+def _run(pm: Prepared, blind: Array, corner: Array, key: Array, precision: Array, steps: Array, *,
+         config: SolverConfig, capacity):
+    """init, then `drive`; -> (states [M, ...], lower [M], upper [M], rounds [M])."""
     axes = batch_axes(pm)
     states = jax.vmap(lambda p, b, c: init(p, config, blind=b, corner=c, capacity=capacity,
                                            precision=precision), in_axes=(axes, 0, 0))(pm, blind, corner)
-    n_cap, u_cap = capacity
-    per_round = config.trials * config.depth
-    m_n = blind.shape[0]
-    bounds = jax.vmap(lambda p, s: bounds_at_start(p, s, config), in_axes=(axes, 0))
-
-    def body(carry):
-        i, states, key, run = carry
-        key, sub = jax.random.split(key)
-        full = (states.num_lower + per_round > config.fill_ratio * n_cap) | \
-            (states.num_upper + per_round > config.fill_ratio * u_cap) | states.overflow
-
-        def prune(s):
-            pruned = jax.vmap(lambda st: compact(st, config))(s)
-            pick = lambda a, b: jnp.where(full.reshape((m_n,) + (1,) * (a.ndim - 1)), a, b)
-            return jax.tree_util.tree_map(pick, pruned, s)
-
-        # The predicate is over all variants (unbatched), so the pruning runs only when needed.
-        states = jax.lax.cond(jnp.any(full), prune, lambda s: s, states)
-        states, lower, upper, _ = batched_step(pm, states, jax.random.split(sub, m_n), run,
-                                               config)
-        # `run` is the gap before this round: a variant that converged during it runs one more
-        # round at most (one round of information is cheaper than a second bounds evaluation).
-        return i + 1, states, key, run & (upper - lower > precision)
-
-    cond = lambda carry: (carry[0] < steps) & jnp.any(carry[3])
-    rounds, states, _, _ = jax.lax.while_loop(cond, body, (jnp.int32(0), states, key,
-                                                           jnp.ones(m_n, bool)))
-    lower, upper = bounds(pm, states)
-    return states, lower, upper, rounds
+    base = jax.random.split(key, blind.shape[0])
+    return drive(pm, states, base, steps, precision, config, capacity)
 
 
 def _shard(tree, axes, mesh):
@@ -302,10 +361,18 @@ def solve_batch(models: Sequence, config: Optional[SolverConfig] = None, key=Non
                                  f"{len(devices)} devices")
             mesh = Mesh(devices, ("variants",))
             pm = _shard(pm, axes, mesh)
-        blind, corner = _batched_bounds(pm, axes)
-        states, lower, upper, rounds = _run(pm, blind, corner, key, jnp.float32(precision),
-                                            config=config, steps=int(steps), capacity=capacity)
-        states = jax.block_until_ready(states)
+        blind, corner = jax.block_until_ready(_batched_bounds(pm, axes))
+        t_setup = time.perf_counter() - t0
+        # Compiled ahead of time (its cost reported apart) and kept per signature; steps is
+        # traced, so one compilation serves every budget.
+        args = (pm, blind, corner, key, jnp.float32(precision), jnp.int32(steps))
+        sig = (_signature(*args, config), capacity, bool(shard), len(jax.devices()))
+        t_c = time.perf_counter()
+        exe = _COMPILED.get(sig)
+        if exe is None:
+            exe = _COMPILED[sig] = _run.lower(*args, config=config, capacity=capacity).compile()
+        t_compile = time.perf_counter() - t_c
+        states, lower, upper, rounds = jax.block_until_ready(exe(*args))
     host = jax.device_get(states)
     pm_host = jax.device_get(pm)
     alphas = []
@@ -318,4 +385,11 @@ def solve_batch(models: Sequence, config: Optional[SolverConfig] = None, key=Non
                                        float(np.asarray(pm_i.discount))))
     return BatchResult(alphas=alphas, lower=np.asarray(lower, np.float64),
                        upper=np.asarray(upper, np.float64), time_s=time.perf_counter() - t0,
-                       steps=int(steps), prepared=pm, state=states, rounds=int(rounds))
+                       steps=int(steps), prepared=pm, state=states,
+                       rounds=np.asarray(rounds, np.int64),
+                       setup_s=t_setup, compile_s=t_compile)
+
+
+# Compiled in-graph loops by (argument shapes, config, capacity, sharding): a second call on a
+# same-shape batch compiles nothing.
+_COMPILED: dict = {}
