@@ -289,6 +289,8 @@ def main(argv=None) -> int:
             w.writerows(rows)
         args.out.with_suffix(".json").write_text(json.dumps({"meta": totals, "mutants": rows},
                                                             indent=1))
+    import signal
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))   # so `finally` restores the files
     try:
         for i, m in enumerate(pick):
             if only is not None and i not in only:

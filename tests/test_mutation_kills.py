@@ -456,3 +456,48 @@ def test_pomdpx_sparse_cpt_orders_singles_after_blocks(tmp_path, monkeypatch, ex
     monkeypatch.setattr(px, "_SPARSE_CPT", 8)          # the h1 table has 2 * 3 * 3 = 18 cells
     monkeypatch.setattr(px, "_EXPAND", expand)
     np.testing.assert_allclose(dense_transition(load_model(path)), expect, atol=1e-7)
+
+
+# ----------------------------------------------------------------------------------------------
+# Policy checks and the simulator's chunking (survivors of experiments/mutate.py, seed 0)
+
+def test_check_alphas_names_the_vector_with_a_bad_action_or_entry():
+    """policy.py:122 (`i = int(np.argmax(bad))` removed): the action and finiteness checks name
+    the first offending vector in a PolicyError, not an UnboundLocalError."""
+    from avr.pomdp.policy import PolicyError, check_alphas
+    from avr.problems import tiger
+    model = tiger()
+    ok = dict(values=np.zeros((3, 2), np.float32), x=np.zeros(3, np.int32))
+    bad_action = AlphaVectors(action=np.array([0, 2, 3], np.int32), **ok)
+    with pytest.raises(PolicyError, match=r"vector 2 has action 3, outside \[0, 3\)") as err:
+        check_alphas(model, bad_action, "t.policy")
+    assert err.value.vector == 2
+    values = np.zeros((3, 2), np.float32)
+    values[1, 0] = np.nan
+    bad_value = AlphaVectors(values=values, action=np.zeros(3, np.int32), x=np.zeros(3, np.int32))
+    with pytest.raises(PolicyError, match="vector 1 has a non-finite entry"):
+        check_alphas(model, bad_value, "t.policy")
+
+
+def test_simulate_runs_one_episode_at_a_time_when_a_chunk_cannot_hold_one(monkeypatch):
+    """simulate.py:106 (`max(1, ...)` -> `max(0, ...)`, and its min <-> max swaps): all episodes
+    go in one batch when they fit (never more than asked); when one episode's step temporaries
+    exceed CHUNK_FLOATS the batch is 1 episode, never 0, and the returns are the same. Oracle:
+    always-listen Tiger returns -(1 - g^H) / (1 - g) in every episode."""
+    import jax
+    import avr.pomdp.simulate as sim
+    from avr.pomdp.policy import prepare_policy
+    from avr.problems import tiger
+    model = tiger()
+    listen = AlphaVectors(values=np.array([[-20.0, -20.0], [-1e3, -1e3]], np.float32),
+                          action=np.array([0, 1], np.int32), x=np.zeros(2, np.int32))
+    g, horizon = float(model.discount), 20
+    exact = -(1 - g ** horizon) / (1 - g)
+    full = sim.simulate(model, listen, jax.random.PRNGKey(0), episodes=3, horizon=horizon)
+    momdp = sim._as_device_momdp(model)
+    assert sim.batch_size_for(momdp, prepare_policy(momdp, listen), 3, False) == 3
+    monkeypatch.setattr(sim, "CHUNK_FLOATS", 1)
+    assert sim.batch_size_for(momdp, prepare_policy(momdp, listen), 3, False) == 1
+    tight = sim.simulate(model, listen, jax.random.PRNGKey(0), episodes=3, horizon=horizon)
+    assert full["mean"] == pytest.approx(exact, abs=1e-4)
+    assert tight["mean"] == pytest.approx(exact, abs=1e-4) and tight["episodes"] == 3
