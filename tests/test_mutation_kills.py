@@ -501,3 +501,17 @@ def test_simulate_runs_one_episode_at_a_time_when_a_chunk_cannot_hold_one(monkey
     tight = sim.simulate(model, listen, jax.random.PRNGKey(0), episodes=3, horizon=horizon)
     assert full["mean"] == pytest.approx(exact, abs=1e-4)
     assert tight["mean"] == pytest.approx(exact, abs=1e-4) and tight["episodes"] == 3
+
+
+def test_simulate_default_horizon_is_100_steps():
+    """simulate.py:125 (default horizon 100 -> 101): without `horizon`, always-listen Tiger returns
+    exactly the 100-step closed form -(1 - g^100) / (1 - g) (101 steps differ by g^100 = 0.006)."""
+    import jax
+    from avr.pomdp.simulate import simulate
+    from avr.problems import tiger
+    model = tiger()
+    listen = AlphaVectors(values=np.array([[-20.0, -20.0], [-1e3, -1e3]], np.float32),
+                          action=np.array([0, 1], np.int32), x=np.zeros(2, np.int32))
+    g = float(model.discount)
+    out = simulate(model, listen, jax.random.PRNGKey(1), episodes=2)
+    assert out["mean"] == pytest.approx(-(1 - g ** 100) / (1 - g), abs=1e-3)
