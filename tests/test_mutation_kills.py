@@ -515,3 +515,16 @@ def test_simulate_default_horizon_is_100_steps():
     g = float(model.discount)
     out = simulate(model, listen, jax.random.PRNGKey(1), episodes=2)
     assert out["mean"] == pytest.approx(-(1 - g ** 100) / (1 - g), abs=1e-3)
+
+
+@pytest.mark.parametrize("episodes, horizon", [(0, 10), (5, -1)])
+def test_simulate_rejects_no_episodes_and_negative_horizon(episodes, horizon):
+    """simulate.py:133 (the ValueError removed): zero episodes or a negative horizon is refused
+    at the boundary with both numbers in the message, before anything is compiled."""
+    import jax
+    from avr.pomdp.simulate import simulate
+    from avr.problems import tiger
+    listen = AlphaVectors(values=np.array([[-20.0, -20.0]], np.float32),
+                          action=np.array([0], np.int32), x=np.zeros(1, np.int32))
+    with pytest.raises(ValueError, match=f"got {episodes} and {horizon}"):
+        simulate(tiger(), listen, jax.random.PRNGKey(0), episodes=episodes, horizon=horizon)
