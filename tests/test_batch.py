@@ -178,3 +178,16 @@ def test_sharded_over_four_host_devices_equals_unsharded():
     np.testing.assert_allclose(sharded[0], plain[0], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(sharded[1], plain[1], rtol=1e-5, atol=1e-5)
     assert sharded[2] == plain[2]
+
+
+def test_depth_limit_doubles_and_saturates():
+    """The batched rounds double the trial depth limit after each round as solver.step does,
+    saturating: a plain 2 * limit wrapped int32 to 0 after ~26 rounds (every trial then stopped
+    at the root and the lower bound stalled)."""
+    import jax.numpy as jnp
+    limit = jnp.int32(32)
+    seen = []
+    for _ in range(40):
+        limit = batch._doubled(limit)
+        seen.append(int(limit))
+    assert seen[:3] == [64, 128, 256] and min(seen) > 0 and seen[-1] == 1 << 30

@@ -50,6 +50,12 @@ Array = jax.Array
 _DEPTH_LIMIT = "depth_limit" in {f.name for f in dataclasses.fields(SolverState)}
 
 
+def _doubled(limit: Array) -> Array:
+    """The depth limit after a round, as solver.step: doubled, saturating at 2^30 (a plain
+    2 * limit overflows int32 after ~26 rounds and stops every trial at depth 0)."""
+    return 2 * jnp.minimum(limit, 1 << 29)
+
+
 @dataclass(frozen=True)
 class BatchResult:
     """Per-variant results of `solve_batch`."""
@@ -237,7 +243,7 @@ def _restart(pm: Prepared, d_i, steps: Array, precision: Array, cfg: SolverConfi
     if _DEPTH_LIMIT:   # the round that just finished doubles the limit (as solver.step)
         dl = st.depth_limit
         st = st.replace(depth_limit=jnp.where(idle & (rounds > 0) & run,
-                                              jnp.minimum(2 * dl, 1 << 30), dl))
+                                              _doubled(dl), dl))
     new, eps_new, lo, up = _round_start(pm, st, jax.random.fold_in(base, rounds), True, cfg)
     go = idle & run & (rounds < steps) & (up - lo > precision)
     pick = lambda a, b: jnp.where(go, a, b)
@@ -305,7 +311,7 @@ def drive(pm: Prepared, states: SolverState, base: Array, steps: Array, precisio
     if _DEPTH_LIMIT:   # a last round not yet seen by `_restart` doubles the limit too
         dl = states.depth_limit
         states = states.replace(depth_limit=jnp.where(d.run & (d.rounds > 0),
-                                                      jnp.minimum(2 * dl, 1 << 30), dl))
+                                                      _doubled(dl), dl))
     lower, upper = jax.vmap(lambda p, s: bounds_at_start(p, s, config), in_axes=(axes, 0))(pm, states)
     return states, lower, upper, d.rounds
 
