@@ -91,7 +91,7 @@ def run_task(name, models, params, args):
                       precision=args.precision, capacity=cap)
     t_batch = time.perf_counter() - t0
     _log(f"{name}: batch {t_batch:.1f} s (setup {res.setup_s:.1f}, compile {res.compile_s:.1f}, "
-         f"{res.rounds} rounds); gap mean {np.mean(res.upper - res.lower):.4g}, "
+         f"{int(np.max(res.rounds))} rounds); gap mean {np.mean(res.upper - res.lower):.4g}, "
          f"max {np.max(res.upper - res.lower):.4g}")
     n = len(models)
     k = min(args.sequential, n)
@@ -109,7 +109,8 @@ def run_task(name, models, params, args):
     per = t_seq / max(n_seq, 1)
     total = per * n
     rel = [float((res.lower[s["i"]] - s["lower"]) / max(abs(s["lower"]), 1e-9)) for s in seq]
-    return dict(task=name, variants=n, steps=args.steps, rounds=res.rounds,
+    return dict(task=name, variants=n, steps=args.steps, rounds=int(np.max(res.rounds)),
+                rounds_per_variant=res.rounds.tolist(),
                 trials=cfg.trials, depth=cfg.depth, precision=args.precision,
                 batch_s=round(t_batch, 2), batch_setup_s=round(res.setup_s, 2),
                 batch_compile_s=round(res.compile_s, 2),
@@ -117,10 +118,10 @@ def run_task(name, models, params, args):
                 sequential_s_measured=round(t_seq, 2), sequential_s_per_variant=round(per, 2),
                 sequential_s_all=round(total, 1), extrapolated=n_seq < n,
                 ratio=round(total / t_batch, 2),
-                worst_rel_lower_shortfall=round(-min(min(rel), 0.0), 6) if rel else None,
+                worst_rel_lower_shortfall=round(max(0.0, -min(rel)), 6) if rel else None,
                 worst_rel_lower_excess=round(max(max(rel), 0.0), 6) if rel else None,
-                within_1pct_or_above=sum(r >= -0.01 for r in rel),
-                within_1pct=sum(abs(r) <= 0.01 for r in rel),
+                within_1pct_or_above=int(sum(r >= -0.01 for r in rel)),
+                within_1pct=int(sum(abs(r) <= 0.01 for r in rel)),
                 rel_lower_diff=[round(r, 6) for r in rel],
                 upper_ge_lower=bool(np.all(res.upper >= res.lower - 1e-4)),
                 gap_mean=float(np.mean(res.upper - res.lower)),
@@ -163,7 +164,7 @@ def main(argv=None) -> int:
                 cache_dir=str(jax.config.jax_compilation_cache_dir),
                 command="python -m experiments.bench_batch " +
                 " ".join(argv if argv is not None else sys.argv[1:]))
-    (args.out / "bench_batch.json").write_text(json.dumps(dict(meta=meta, rows=rows), indent=1))
+    (args.out / "bench_batch.json").write_text(json.dumps(dict(meta=meta, rows=rows), indent=1, default=float))
     md = [f"device: {device}; cpus {meta['cpus']}; load average at the end {meta['load'][0]:.1f}; "
           f"{meta['date']}", "",
           "| task | variants | rounds | solve_batch s (setup, compile) | solve() measured (n, s) | "
