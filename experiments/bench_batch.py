@@ -101,14 +101,22 @@ def run_task(name, models, params, args):
     for i in order:
         r = solve(models[i], timeout=args.seq_timeout, precision=args.precision)
         t_seq += r.time_s
+        # When solve's own lower bound first came within 1% of its final value, and when it
+        # first reached the batch's lower bound (None: never): what a sequential driver that
+        # knew when to stop would have spent (its compilation included).
+        first = lambda ok: next((h["time_s"] for h in r.history if ok(h["lower"])), None)
         seq.append(dict(i=i, lower=r.lower, upper=r.upper, time_s=r.time_s,
-                        rounds=len(r.history) - 1))
+                        rounds=len(r.history) - 1,
+                        t_within_1pct_of_own=first(lambda v: v >= r.lower - 0.01 * abs(r.lower)),
+                        t_to_batch_lower=first(lambda v: v >= res.lower[i] - 1e-6 * abs(res.lower[i]))))
         _log(f"{name}: solve #{i} {r.time_s:.1f} s  {r.lower:.4f} / {r.upper:.4f}   "
              f"batch {res.lower[i]:.4f} / {res.upper[i]:.4f}")
     n_seq = len(seq)
     per = t_seq / max(n_seq, 1)
     total = per * n
     rel = [float((res.lower[s["i"]] - s["lower"]) / max(abs(s["lower"]), 1e-9)) for s in seq]
+    own = [s["t_within_1pct_of_own"] for s in seq]
+    own_mean = float(np.mean(own)) if own and None not in own else None
     return dict(task=name, variants=n, steps=args.steps, rounds=int(np.max(res.rounds)),
                 rounds_per_variant=res.rounds.tolist(),
                 trials=cfg.trials, depth=cfg.depth, precision=args.precision,
@@ -118,6 +126,10 @@ def run_task(name, models, params, args):
                 sequential_s_measured=round(t_seq, 2), sequential_s_per_variant=round(per, 2),
                 sequential_s_all=round(total, 1), extrapolated=n_seq < n,
                 ratio=round(total / t_batch, 2),
+                sequential_s_per_variant_to_1pct_of_own=(round(own_mean, 2) if own_mean is not None
+                                                         else None),
+                ratio_at_1pct_of_own=(round(own_mean * n / t_batch, 2) if own_mean is not None
+                                      else None),
                 worst_rel_lower_shortfall=round(max(0.0, -min(rel)), 6) if rel else None,
                 worst_rel_lower_excess=round(max(max(rel), 0.0), 6) if rel else None,
                 within_1pct_or_above=int(sum(r >= -0.01 for r in rel)),
@@ -169,8 +181,9 @@ def main(argv=None) -> int:
           f"{meta['date']}", "",
           "| task | variants | rounds | solve_batch s (setup, compile) | solve() measured (n, s) | "
           "solve() s per variant | one after another, all variants s | ratio | lower within 1% "
-          "(or above) | worst rel. shortfall / excess | upper >= lower | gap mean / max |",
-          "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+          "(or above) | worst rel. shortfall / excess | upper >= lower | gap mean / max | solve() s to "
+          "1% of its final lower (mean) | ratio at that point |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         ext = " (extrapolated)" if r["extrapolated"] else ""
         md.append(f"| {r['task']} | {r['variants']} | {r['rounds']} | {r['batch_s']} "
@@ -179,7 +192,8 @@ def main(argv=None) -> int:
                   f"{r['sequential_s_per_variant']} | {r['sequential_s_all']}{ext} | "
                   f"{r['ratio']}x | {r['within_1pct_or_above']} of {r['sequential_measured']} | "
                   f"{r['worst_rel_lower_shortfall']} / {r['worst_rel_lower_excess']} | "
-                  f"{r['upper_ge_lower']} | {r['gap_mean']:.3g} / {r['gap_max']:.3g} |")
+                  f"{r['upper_ge_lower']} | {r['gap_mean']:.3g} / {r['gap_max']:.3g} | "
+                  f"{r['sequential_s_per_variant_to_1pct_of_own']} | {r['ratio_at_1pct_of_own']}x |")
     (args.out / "bench_batch.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
     return 0
