@@ -241,10 +241,13 @@ def structure(config, arrays: AORArrays) -> Structure:
     scfg = solver_config(s.trials, s.depth, gamma, model.num_y)
     cap = pure_capacity(scfg, a_n, x_n)
     iters = int(max(BOUND_MAX_ITERS, 20.0 / (1.0 - gamma)))
-    raw = _make_run(config, pm, jnp.asarray(mask), scfg, cap, iters)
+    fn = _make_run(config, scfg, cap, iters)
+    consts = (pm, jnp.asarray(mask))
     st = Structure(model=model, prepared=pm, move_mask=jnp.asarray(mask), config=scfg,
-                   capacity=cap, bound_iters=iters, fn=jax.jit(raw),
-                   batched=jax.jit(jax.vmap(raw, in_axes=(None, 0, 0))), raw=raw)
+                   capacity=cap, bound_iters=iters, fn=functools.partial(jax.jit(fn), consts),
+                   batched=functools.partial(jax.jit(jax.vmap(fn, in_axes=(None, None, 0, 0))),
+                                             consts),
+                   raw=functools.partial(fn, consts))
     _STRUCTURES[skey] = st
     return st
 
@@ -273,14 +276,16 @@ def _nan_rms(a: Array) -> Array:
     return jnp.where(n > 0, jnp.sqrt(ms.sum() / jnp.maximum(n, 1)), jnp.nan)
 
 
-def _make_run(config, pm, move_mask, scfg, capacity, bound_iters: int):
+def _make_run(config, scfg, capacity, bound_iters: int):
+    """fn(consts = (Prepared, move mask [A, X]), arrays, leaves, key) -> (metrics, per-run)."""
     from avr.aor import evaluate, planner
     gamma = float(config.solver.discount)
     lookahead = bool(config.solver.lookahead)
     runs, horizon = int(config.eval.runs), int(config.eval.horizon)
     precision = float(config.solver.precision)
 
-    def fn(arrays: AORArrays, leaves: Dict[str, Array], key: Array):
+    def fn(consts, arrays: AORArrays, leaves: Dict[str, Array], key: Array):
+        pm, move_mask = consts              # arguments, not closure constants: XLA would fold them
         k_solve, k_eval = jax.random.split(key)
         reward, cost, j_e = planning_reward(pm.reward, move_mask, arrays, leaves)
         v = cost.shape[0]

@@ -254,9 +254,9 @@ class Structure(NamedTuple):
     capacity: tuple
     bound_iters: int
     steps: int
-    fn: object              # jitted pure run: (arrays, leaves {k: []}, key) -> metrics {k: []}
+    fn: object              # jitted (arrays, leaves {k: []}, key) -> (metrics {k: []}, alphas)
     batched: object         # the same, vmapped over leaves and keys
-    raw: object             # the unjitted function (for a caller's own jit / vmap / sharding)
+    raw: object             # unjitted, the same (for a caller's jit / vmap; consts closed over)
 
 
 def _momdp(config, image_obs, costs: dict, discount: float):
@@ -295,11 +295,14 @@ def structure(config, arrays: VPRArrays, discount: Optional[float] = None,
     scfg = solver_config(s.trials, s.depth, gamma, model.num_y)
     cap = pure_capacity(scfg, model.num_actions, model.num_x)
     iters = int(max(BOUND_MAX_ITERS, 20.0 / (1.0 - gamma)))
-    fn = _make_run(config, model, pm, jnp.asarray(basis, jnp.float32), scfg, cap, iters,
-                   int(s.steps), returns)
+    fn = _make_run(config, scfg, cap, iters, int(s.steps), returns)
+    consts = (model, pm, jnp.asarray(basis, jnp.float32))
     st = Structure(model=model, prepared=pm, basis=basis, config=scfg, capacity=cap,
-                   bound_iters=iters, steps=int(s.steps), fn=jax.jit(fn),
-                   batched=jax.jit(jax.vmap(fn, in_axes=(None, 0, 0))), raw=fn)
+                   bound_iters=iters, steps=int(s.steps),
+                   fn=functools.partial(jax.jit(fn), consts),
+                   batched=functools.partial(jax.jit(jax.vmap(fn, in_axes=(None, None, 0, 0))),
+                                             consts),
+                   raw=functools.partial(fn, consts))
     _STRUCTURES[skey] = st
     return st
 
@@ -316,8 +319,9 @@ def eval_keys(key: Array, reps: int):
     return [tuple(jax.random.split(jax.random.fold_in(key, r))) for r in range(reps)]
 
 
-def _make_run(config, model, pm, basis, scfg, capacity, bound_iters: int, steps: int,
+def _make_run(config, scfg, capacity, bound_iters: int, steps: int,
               returns: Optional[tuple] = None):
+    """fn(consts = (MOMDP, Prepared, reward basis), arrays, leaves, key) -> (metrics, alphas)."""
     from avr.vpr import mht
     from avr.vpr.evaluate import EpisodeDomain, Planner, episode
     sc, ev = config.scene, config.eval
@@ -329,7 +333,8 @@ def _make_run(config, model, pm, basis, scfg, capacity, bound_iters: int, steps:
                            cells=cells, max_steps=ev.max_steps)
     per_test = jax.vmap(ep, in_axes=(None, None, 0, 0, 0, 0, None))
 
-    def fn(arrays: VPRArrays, leaves: Dict[str, Array], key: Array) -> Dict[str, Array]:
+    def fn(consts, arrays: VPRArrays, leaves: Dict[str, Array], key: Array) -> Dict[str, Array]:
+        model, pm, basis = consts           # arguments, not closure constants: XLA would fold them
         k_solve, k_eval = jax.random.split(key)
         w = jnp.stack([jnp.asarray(leaves[k], jnp.float32) for k in COSTS])
         p = pm.replace(reward=jnp.tensordot(w, basis, 1),
