@@ -86,7 +86,7 @@ def _variant(tree, axes, i):
     return jax.tree_util.tree_map(lambda a, ax: a if ax is None else a[i], tree, axes)
 
 
-@pytest.mark.parametrize("kind", ["pomdp", "momdp"])
+@pytest.mark.parametrize("kind", [pytest.param("pomdp", marks=pytest.mark.slow), "momdp"])
 def test_drive_is_solver_step_per_variant(kind):
     """`drive` (the trial loop outside the vmap, each variant starting its next round when its
     last one ends, finished variants masked) gives each variant exactly what `solver.step`
