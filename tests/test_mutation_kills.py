@@ -528,3 +528,50 @@ def test_simulate_rejects_no_episodes_and_negative_horizon(episodes, horizon):
                           action=np.array([0], np.int32), x=np.zeros(1, np.int32))
     with pytest.raises(ValueError, match=f"got {episodes} and {horizon}"):
         simulate(tiger(), listen, jax.random.PRNGKey(0), episodes=episodes, horizon=horizon)
+
+
+# ----------------------------------------------------------------------------------------------
+# Solver core (survivors of experiments/mutate.py over bounds.py / solver.py, seed 0)
+
+def test_prepare_rejects_a_pattern_with_other_successor_lists():
+    """bounds.py:118 (the pattern check removed): `prepare(model, pattern)` builds the index
+    tables from the pattern, so a pattern whose next_x / next_y differ from the model's would
+    silently give the model the pattern's successors. It must raise ModelError instead; a
+    pattern with the same lists (and a superset of the positive entries) is accepted."""
+    from avr.pomdp.bounds import prepare
+    from avr.pomdp.model import ModelError
+    from test_backup import mixed_momdp
+    model = mixed_momdp(0)
+    prepare(model, pattern=model)
+    ny = np.asarray(model.next_y).copy()
+    ny[2, 0, 0, 0] = (ny[2, 0, 0, 0] + 1) % model.num_y
+    other = make_momdp(model.next_x, ny, model.next_prob, model.observation, model.reward,
+                       model.initial_x, model.initial_y, model.discount)
+    with pytest.raises(ModelError, match="differ from the pattern"):
+        prepare(model, pattern=other)
+
+
+def test_saw_entries_cap_is_whole_rows_and_keeps_an_upper_bound():
+    """solver.py:414 (`saw_entries // Y` -> `/`): the sawtooth row cap is a whole number of rows
+    (saw_entries // Y, at least 1), and a backup capped by saw_entries alone (no saw_rows, the
+    tiers disabled) still matches the NumPy enumeration's lower bound and vector and stays above
+    its upper bound (the other rows get the corner interpolation)."""
+    from avr.pomdp import solver as S
+    from avr.pomdp.bounds import prepare
+    from test_backup import mixed_momdp, numpy_backup, random_state
+    cfg = S.SolverConfig(saw_entries=6, saw_rows=0, tier_saw_rows=1)
+    assert S._saw_row_cap(cfg, 3) == 2 and type(S._saw_row_cap(cfg, 3)) is int
+    assert S._saw_row_cap(cfg, 100) == 1
+    model = mixed_momdp(1)
+    pm = prepare(model)
+    rng = np.random.default_rng(101)
+    st, ref = random_state(pm, rng)
+    for _ in range(2):
+        x = int(rng.integers(model.num_x))
+        b = rng.random(pm.shape[2]) ** 2
+        b = (b / b.sum()).astype(np.float32)
+        out = S._backup_point(pm, st, np.int32(x), b, False, cfg)
+        q_low, q_up, vec = numpy_backup(model, ref, x, b.astype(np.float64))
+        np.testing.assert_allclose(np.asarray(out.q_lower), q_low, rtol=1e-5, atol=1e-4)
+        np.testing.assert_allclose(np.asarray(out.new_vector), vec, rtol=1e-5, atol=1e-4)
+        assert np.all(np.asarray(out.q_upper) >= q_up - 1e-4)
