@@ -240,6 +240,8 @@ def main(argv=None) -> int:
     ap.add_argument("--core", default="0", help="taskset core list ('' = none)")
     ap.add_argument("--out", type=Path)
     ap.add_argument("--list", action="store_true")
+    ap.add_argument("--baseline-s", action="append", default=[],
+                    help="FILE=SECONDS: reuse a passing baseline measured earlier (recorded)")
     ap.add_argument("--only", default=None, help="run only mutants whose index (i) is listed")
     args = ap.parse_args(argv)
     tree = args.tree.resolve()
@@ -265,15 +267,20 @@ def main(argv=None) -> int:
     rows = []
     originals = {f: (tree / f).read_text() for f in args.files}
     baseline = {}
+    given = {f.strip(): float(v) for f, _, v in (b.partition("=") for b in args.baseline_s)}
     for f in args.files:
         targs = mapping.get(f) or shlex.split(args.default_tests)
+        if f in given:
+            baseline[f] = given[f]
+            print(f"baseline {f}: given, {given[f]:.1f} s", flush=True)
+            continue
         st, secs, tail = run_tests(tree, targs, 1800, args.core)
         baseline[f] = secs
         print(f"baseline {f}: {st} in {secs:.1f} s ({tail})", flush=True)
         if st != "survived":
             sys.exit(f"baseline tests fail for {f}: {tail}")
     totals = {"mutants": {f: len(v) for f, v in per_file.items()}, "baseline_s": baseline,
-              "seed": args.seed, "sample": args.sample, "commit": subprocess.run(
+              "baseline_given": sorted(given), "seed": args.seed, "sample": args.sample, "commit": subprocess.run(
                   ["git", "rev-parse", "HEAD"], cwd=tree, capture_output=True,
                   text=True).stdout.strip(), "tests": {f: mapping.get(f) or
               shlex.split(args.default_tests) for f in args.files}}

@@ -575,3 +575,20 @@ def test_saw_entries_cap_is_whole_rows_and_keeps_an_upper_bound():
         np.testing.assert_allclose(np.asarray(out.q_lower), q_low, rtol=1e-5, atol=1e-4)
         np.testing.assert_allclose(np.asarray(out.new_vector), vec, rtol=1e-5, atol=1e-4)
         assert np.all(np.asarray(out.q_upper) >= q_up - 1e-4)
+
+
+@pytest.mark.parametrize("timeout, grace, expect", [(1.0, None, 10.0), (25.0, None, 25.0),
+                                                    (300.0, None, 60.0), (5.0, 0.0, 0.0),
+                                                    (5.0, 3.5, 3.5)])
+def test_compile_grace_default_is_the_timeout_clipped_to_10_60(monkeypatch, timeout, grace,
+                                                               expect):
+    """solver.py:1559 (the clip's 10.0 -> 11.0): solve's documented default compile_grace is the
+    timeout clipped to [10, 60] s; an explicit value (0 = strict) is passed as given. `_solve`
+    is replaced by a recorder, so nothing is compiled."""
+    import avr.pomdp.solver as S
+    from avr.problems import tiger
+    seen = []
+    monkeypatch.setattr(S, "_solve", lambda model, config, key, timeout, precision, progress,
+                        grace: seen.append((timeout, grace)) or "result")
+    assert S.solve(tiger(), timeout=timeout, compile_grace=grace) == "result"
+    assert seen == [(timeout, expect)]
