@@ -191,3 +191,25 @@ def test_depth_limit_doubles_and_saturates():
         limit = batch._doubled(limit)
         seen.append(int(limit))
     assert seen[:3] == [64, 128, 256] and min(seen) > 0 and seen[-1] == 1 << 30
+
+
+def test_budget_that_cannot_fill_needs_no_compaction():
+    """With the default capacity sized from the round budget, nothing can fill, so the program
+    leaves the in-graph compaction out; it gives exactly what the program with compaction gives
+    (which never fires there). Also: the default capacity does fit the budget."""
+    import jax.numpy as jnp
+    models = pomdp_variants()
+    momdps, _ = batch.reduce_batch(models, CFG)
+    pm = batch.prepare_batch(momdps)
+    a_n, x_n, y_n = pm.reward.shape[-3:]
+    steps = 5
+    cap = batch.default_capacity(CFG, y_n, a_n, x_n, steps)
+    assert batch._fits(cap, CFG, a_n, x_n, steps)
+    assert not batch._fits(CAP, CFG, a_n, x_n, 40)
+    blind, corner = batch._batched_bounds(pm, batch.batch_axes(pm))
+    args = (pm, blind, corner, jax.random.key(2), jnp.float32(-1.0), jnp.int32(steps))
+    with_c = batch._run(*args, config=CFG, capacity=cap, compaction=True)
+    without = batch._run(*args, config=CFG, capacity=cap, compaction=False)
+    assert without[3].tolist() == with_c[3].tolist() == [steps] * len(models)
+    for a, b in zip(jax.tree_util.tree_leaves(with_c), jax.tree_util.tree_leaves(without)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

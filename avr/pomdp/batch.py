@@ -111,11 +111,26 @@ def reduce_batch(models, config: SolverConfig):
     return [as_momdp(m) for m in models], [_Reduction(flat=m) for m in models]
 
 
-def default_capacity(config: SolverConfig, y_n: int):
-    """(N, U) for a batch: room for four rounds of insertions (at least 1024 vectors)."""
+def default_capacity(config: SolverConfig, y_n: int, a_n: int = 0, x_n: int = 0,
+                     steps: Optional[int] = None):
+    """(N, U) for a batch. With the round budget `steps` (and A, X): room for every insertion the
+    budget can make (A * X blind vectors + steps * trials * depth), so that no buffer can fill
+    and the program needs no in-graph compaction, as long as that fits config.max_vectors /
+    max_points; else room for four rounds of insertions (at least 1024 vectors)."""
     per_round = config.trials * config.depth
-    n_cap = 1 << max(int(max(4 * per_round, 1024)) - 1, 1).bit_length()
+    pow2 = lambda n: 1 << max(int(n) - 1, 1).bit_length()
+    if steps is not None:
+        n_cap, u_cap = pow2(a_n * x_n + steps * per_round), pow2(steps * per_round)
+        if n_cap <= config.max_vectors and u_cap <= config.max_points:
+            return n_cap, u_cap
+    n_cap = pow2(max(4 * per_round, 1024))
     return n_cap, 2 * n_cap
+
+
+def _fits(capacity, config: SolverConfig, a_n: int, x_n: int, steps: int) -> bool:
+    """No buffer can fill within `steps` rounds (so compaction is never needed)."""
+    per_round = config.trials * config.depth
+    return capacity[0] >= a_n * x_n + steps * per_round and capacity[1] >= steps * per_round
 
 
 def _batched_bounds(pm: Prepared, axes: Prepared):
@@ -257,12 +272,15 @@ def _restart(pm: Prepared, d_i, steps: Array, precision: Array, cfg: SolverConfi
 
 
 def drive(pm: Prepared, states: SolverState, base: Array, steps: Array, precision: Array,
-          config: SolverConfig, capacity):
+          config: SolverConfig, capacity, compaction: bool = True):
     """Up to `steps` rounds of every variant, each variant starting its next round as soon as
     its last one ends (no variant waits for the slowest trial of the batch), until it has run
     `steps` rounds or its gap at b0 is within precision. Round r of variant i is
     `solver.step(pm_i, state_i, fold_in(base[i], r), config)` exactly, as long as no buffer
     fills; a full buffer is compacted in-graph (`solver.compact`) between trial steps.
+    compaction=False leaves the compaction out of the program (smaller, faster to compile): only
+    for capacities no budget of `steps` rounds can fill (`_fits`); an insertion that finds no
+    room is dropped either way (the bounds stay valid).
     Traceable; config resolved. -> (states, lower [M], upper [M] at b0, rounds [M])."""
     axes = batch_axes(pm)
     m_n = base.shape[0]
@@ -306,7 +324,11 @@ def drive(pm: Prepared, states: SolverState, base: Array, steps: Array, precisio
         go_on = lambda c: more(c[0]) & ~jnp.any(full_of(c[0].trials.state) & ~c[1])
         return jax.lax.while_loop(go_on, trial_steps, (d, full_of(st)))[0]
 
-    d = jax.lax.while_loop(more, epoch, restart(pm, d))
+    if compaction:
+        d = jax.lax.while_loop(more, epoch, restart(pm, d))
+    else:
+        d = jax.lax.while_loop(lambda c: more(c[0]), trial_steps,
+                               (restart(pm, d), jnp.zeros(m_n, bool)))[0]
     states = d.trials.state
     if _DEPTH_LIMIT:   # a last round not yet seen by `_restart` doubles the limit too
         dl = states.depth_limit
@@ -316,15 +338,15 @@ def drive(pm: Prepared, states: SolverState, base: Array, steps: Array, precisio
     return states, lower, upper, d.rounds
 
 
-@partial(jax.jit, static_argnames=("config", "capacity"))
+@partial(jax.jit, static_argnames=("config", "capacity", "compaction"))
 def _run(pm: Prepared, blind: Array, corner: Array, key: Array, precision: Array, steps: Array, *,
-         config: SolverConfig, capacity):
+         config: SolverConfig, capacity, compaction: bool = True):
     """init, then `drive`; -> (states [M, ...], lower [M], upper [M], rounds [M])."""
     axes = batch_axes(pm)
     states = jax.vmap(lambda p, b, c: init(p, config, blind=b, corner=c, capacity=capacity,
                                            precision=precision), in_axes=(axes, 0, 0))(pm, blind, corner)
     base = jax.random.split(key, blind.shape[0])
-    return drive(pm, states, base, steps, precision, config, capacity)
+    return drive(pm, states, base, steps, precision, config, capacity, compaction)
 
 
 def _shard(tree, axes, mesh):
@@ -353,7 +375,10 @@ def solve_batch(models: Sequence, config: Optional[SolverConfig] = None, key=Non
         pm = prepare_batch(momdps)
         y_n = pm.reward.shape[-1]
         config = _resolve(config, float(np.max(np.asarray(pm.discount))), y_n)
-        capacity = tuple(default_capacity(config, y_n) if capacity is None else capacity)
+        a_n, x_n = pm.reward.shape[-3:-1]
+        capacity = tuple(default_capacity(config, y_n, a_n, x_n, int(steps)) if capacity is None
+                         else capacity)
+        compaction = not _fits(capacity, config, a_n, x_n, int(steps))
         if capacity[0] < 2 * config.trials * config.depth or capacity[1] < 2 * config.trials * config.depth:
             raise ValueError(f"solve_batch: capacity {capacity} must hold two rounds "
                              f"(2 * trials * depth = {2 * config.trials * config.depth})")
@@ -372,11 +397,12 @@ def solve_batch(models: Sequence, config: Optional[SolverConfig] = None, key=Non
         # Compiled ahead of time (its cost reported apart) and kept per signature; steps is
         # traced, so one compilation serves every budget.
         args = (pm, blind, corner, key, jnp.float32(precision), jnp.int32(steps))
-        sig = (_signature(*args, config), capacity, bool(shard), len(jax.devices()))
+        sig = (_signature(*args, config), capacity, compaction, bool(shard), len(jax.devices()))
         t_c = time.perf_counter()
         exe = _COMPILED.get(sig)
         if exe is None:
-            exe = _COMPILED[sig] = _run.lower(*args, config=config, capacity=capacity).compile()
+            exe = _COMPILED[sig] = _run.lower(*args, config=config, capacity=capacity,
+                                              compaction=compaction).compile()
         t_compile = time.perf_counter() - t_c
         states, lower, upper, rounds = jax.block_until_ready(exe(*args))
     host = jax.device_get(states)
