@@ -302,7 +302,10 @@ def drive(pm: Prepared, states: SolverState, base: Array, steps: Array, precisio
         full = full_of(st)
 
         def go(s):
-            pruned = jax.vmap(lambda x: compact(x, config))(s)
+            # one variant at a time (lax.map, not vmap): compaction's witness scores are a
+            # [N + U, N] matrix per variant, O(M cap^2) memory if vmapped (34.7 GB for 256 VPR
+            # variants at (2048, 4096))
+            pruned = jax.lax.map(lambda x: compact(x, config), s)
             pick = lambda a, b: jnp.where(full.reshape((m_n,) + (1,) * (a.ndim - 1)), a, b)
             return jax.tree_util.tree_map(pick, pruned, s)
         return jax.lax.cond(jnp.any(full), go, lambda s: s, st)
