@@ -24,7 +24,6 @@ N alpha vectors, U upper-bound points.
 """
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass
 from functools import partial
@@ -37,23 +36,19 @@ import numpy as np
 from avr.pomdp.bounds import (BOUND_MAX_ITERS, Prepared, batch_axes, bound_iterations, bound_start,
                               prepare_batch)
 from avr.pomdp.model import AlphaVectors, MOMDP, POMDP, ModelError, as_momdp
-from avr.pomdp.solver import (SolverConfig, SolverState, _Reduction, _Trials, _backup_point,
-                              _blocks_pay, _dedupe, _insert_points, _insert_vectors, _resolve,
+from avr.pomdp.solver import (SolverConfig, SolverState, _Reduction, _Trials, _doubled_limit,
+                              _trial_step, _blocks_pay, _resolve,
                               _root_values, _signature, _start_probs, _start_values,
                               _to_flat_vectors,
                               blocks_to_momdp, bounds_at_start, compact, export, init,
                               observed_blocks, step, trial_depth)
 
 Array = jax.Array
-# solver.step's round stops its trials at state.depth_limit (doubled after each round) where the
-# solver has that leaf; the batched round below does the same.
-_DEPTH_LIMIT = "depth_limit" in {f.name for f in dataclasses.fields(SolverState)}
 
 
 def _doubled(limit: Array) -> Array:
-    """The depth limit after a round, as solver.step: doubled, saturating at 2^30 (a plain
-    2 * limit overflows int32 after ~26 rounds and stops every trial at depth 0)."""
-    return 2 * jnp.minimum(limit, 1 << 29)
+    """The depth limit after a round, as solver.step (saturating; see `solver._doubled_limit`)."""
+    return _doubled_limit(limit)
 
 
 @dataclass(frozen=True)
@@ -178,66 +173,6 @@ def _round_start(pm: Prepared, st: SolverState, key: Array, run: Array, cfg: Sol
     return c, eps_t, lower, upper
 
 
-def _trial_step(pm: Prepared, eps_t: Array, c: _Trials, cfg: SolverConfig) -> _Trials:
-    """One iteration of solver._round's loop for one variant (forward step of the B trials, or
-    backup of one path depth), a no-op once the variant's round is done (phase 2)."""
-    single_x = pm.succ.shape[0] == 1
-    trials, depth = cfg.trials, cfg.depth
-    gamma = pm.discount
-    running = c.phase < 2
-    fwd = c.phase == 0
-    t = jnp.where(fwd, c.t, c.t - 1)
-    t_safe = jnp.clip(t, 0, depth - 1)
-    xin = jnp.where(fwd, c.x, c.path_x[t_safe])
-    bin_ = jnp.where(fwd, c.belief, c.path_beliefs[t_safe])
-    vin = jnp.where(fwd, c.active, c.path_active[t_safe])
-    st = c.state
-    tol = st.improve_tol
-    rows = jnp.arange(trials)
-    out = jax.vmap(lambda xx, bb: _backup_point(pm, st, xx, bb, single_x, cfg))(xin, bin_)
-
-    ok = _dedupe(xin, bin_, vin & ~fwd & running)
-    st = _insert_vectors(st, out.new_vector, bin_, out.new_action, xin,
-                         ok & (out.new_lower > out.lower_here + tol), out.new_children)
-    st = _insert_points(st, bin_, out.new_upper, xin, ok & (out.new_upper < out.upper_here - tol))
-
-    key, k_a, k_o = jax.random.split(c.key, 3)
-    thresh = eps_t * gamma ** (-t_safe.astype(bin_.dtype))
-    gap = out.upper_here - out.lower_here
-    q_up = out.q_upper + 1e-6 * tol * jax.random.uniform(k_a, out.q_upper.shape)
-    act = jnp.argmax(q_up, axis=-1)
-    if cfg.explore > 0:
-        k_x, k_r = jax.random.split(jax.random.fold_in(k_a, 1))
-        plausible = out.q_upper >= jnp.max(out.q_lower, axis=-1, keepdims=True)
-        other = jax.random.categorical(k_r, jnp.where(plausible, 0.0, -jnp.inf), axis=-1)
-        explore = (rows > 0) & (jax.random.uniform(k_x, (trials,)) < cfg.explore) & \
-            jnp.any(plausible, axis=-1)
-        act = jnp.where(explore, other, act)
-    sel = lambda arr: jnp.take_along_axis(arr, act[:, None, None], axis=1)[:, 0]
-    excess = jnp.maximum(sel(out.succ_upper) - sel(out.succ_lower)
-                         - sel(out.succ_prob) * (thresh / gamma)[:, None], 0.0)
-    has = jnp.any(excess > 0, axis=-1)
-    pick = jax.random.categorical(k_o, jnp.log(jnp.where(has[:, None], excess, 1.0)), axis=-1)
-    nb = out.successors[rows, act, pick]
-    nb = nb / jnp.maximum(nb.sum(-1, keepdims=True), 1e-30)
-    nx = pm.live_x[xin, act, pick]
-    active = c.active & (gap > thresh) & has
-    path_x = c.path_x.at[t_safe].set(jnp.where(fwd, xin, c.path_x[t_safe]))
-    path_b = c.path_beliefs.at[t_safe].set(jnp.where(fwd, bin_, c.path_beliefs[t_safe]))
-    path_v = c.path_active.at[t_safe].set(jnp.where(fwd, c.active, c.path_active[t_safe]))
-    t_new = jnp.where(fwd, t + 1, t)
-    stop = (t_new >= depth) | ~jnp.any(active)
-    if _DEPTH_LIMIT:
-        stop = stop | (t_new >= c.state.depth_limit)
-    go_back = fwd & stop
-    phase = jnp.where(go_back, 1, jnp.where(~fwd & (t <= 0), 2, c.phase))
-    return _Trials(phase=jnp.where(running, phase, c.phase).astype(jnp.int32),
-                   t=jnp.where(running, t_new, c.t),
-                   t_end=jnp.where(go_back, t_new, c.t_end), x=jnp.where(fwd, nx, c.x),
-                   belief=jnp.where(fwd, nb, c.belief), active=jnp.where(fwd, active, c.active),
-                   path_x=path_x, path_beliefs=path_b, path_active=path_v, key=key, state=st)
-
-
 class _Drive(NamedTuple):
     """The carry of `drive`: every variant's round in progress and its round count."""
     trials: _Trials     # batched [M, ...]; phase 2: no round in progress
@@ -255,10 +190,9 @@ def _restart(pm: Prepared, d_i, steps: Array, precision: Array, cfg: SolverConfi
     c, eps_t, rounds, run, lower, upper, base = d_i
     st = c.state
     idle = c.phase == 2
-    if _DEPTH_LIMIT:   # the round that just finished doubles the limit (as solver.step)
-        dl = st.depth_limit
-        st = st.replace(depth_limit=jnp.where(idle & (rounds > 0) & run,
-                                              _doubled(dl), dl))
+    # The round that just finished doubles the limit (as solver.step).
+    dl = st.depth_limit
+    st = st.replace(depth_limit=jnp.where(idle & (rounds > 0) & run, _doubled(dl), dl))
     new, eps_new, lo, up = _round_start(pm, st, jax.random.fold_in(base, rounds), True, cfg)
     go = idle & run & (rounds < steps) & (up - lo > precision)
     pick = lambda a, b: jnp.where(go, a, b)
@@ -333,10 +267,9 @@ def drive(pm: Prepared, states: SolverState, base: Array, steps: Array, precisio
         d = jax.lax.while_loop(lambda c: more(c[0]), trial_steps,
                                (restart(pm, d), jnp.zeros(m_n, bool)))[0]
     states = d.trials.state
-    if _DEPTH_LIMIT:   # a last round not yet seen by `_restart` doubles the limit too
-        dl = states.depth_limit
-        states = states.replace(depth_limit=jnp.where(d.run & (d.rounds > 0),
-                                                      _doubled(dl), dl))
+    # A last round not yet seen by `_restart` doubles the limit too.
+    dl = states.depth_limit
+    states = states.replace(depth_limit=jnp.where(d.run & (d.rounds > 0), _doubled(dl), dl))
     lower, upper = jax.vmap(lambda p, s: bounds_at_start(p, s, config), in_axes=(axes, 0))(pm, states)
     return states, lower, upper, d.rounds
 

@@ -709,81 +709,92 @@ def _round(pm: Prepared, st: SolverState, key: Array, start_p: Array, eps: Array
 
     One while_loop runs both phases so that the backup kernel is traced (and compiled) once:
     steps 0..t_end-1 walk forward, the following t_end steps back up path[t_end-1 .. 0]."""
-    single_x = pm.succ.shape[0] == 1
     trials = cfg.trials
     depth = cfg.depth if cfg.depth is not None else cfg.min_depth   # static: resolve first
-    gamma = pm.discount
     y_n = pm.shape[2]
-    tol = st.improve_tol
     key, k_root, k_eps = jax.random.split(key, 3)
     i0 = jax.random.categorical(k_root, jnp.log(start_p), shape=(trials,))
     x0, b0 = st.start_x[i0].astype(jnp.int32), st.start_beliefs[i0]
     eps_t = eps * jax.random.uniform(k_eps, (trials,), minval=cfg.kappa_spread, maxval=1.0)
-    rows = jnp.arange(trials)
-
-    def body(c: _Trials) -> _Trials:
-        fwd = c.phase == 0
-        t = jnp.where(fwd, c.t, c.t - 1)
-        t_safe = jnp.clip(t, 0, depth - 1)
-        xin = jnp.where(fwd, c.x, c.path_x[t_safe])
-        bin_ = jnp.where(fwd, c.belief, c.path_beliefs[t_safe])
-        vin = jnp.where(fwd, c.active, c.path_active[t_safe])
-        st = c.state
-        out = jax.vmap(lambda xx, bb: _backup_point(pm, st, xx, bb, single_x, cfg))(xin, bin_)
-
-        # Backward phase: store the improved bounds (nothing is stored on the way down).
-        ok = _dedupe(xin, bin_, vin & ~fwd)
-        st = _insert_vectors(st, out.new_vector, bin_, out.new_action, xin,
-                             ok & (out.new_lower > out.lower_here + tol), out.new_children)
-        st = _insert_points(st, bin_, out.new_upper, xin, ok & (out.new_upper < out.upper_here - tol))
-
-        # Forward phase: record the node and choose the successor.
-        key, k_a, k_o = jax.random.split(c.key, 3)
-        thresh = eps_t * gamma ** (-t_safe.astype(bin_.dtype))               # [B]
-        gap = out.upper_here - out.lower_here
-        q_up = out.q_upper + 1e-6 * tol * jax.random.uniform(k_a, out.q_upper.shape)
-        act = jnp.argmax(q_up, axis=-1)                                     # [B]
-        if cfg.explore > 0:
-            # Parallel trials from one root would retrace one path: trials 1.. sometimes take
-            # another action that may still be optimal (upper Q >= best lower Q). Trial 0 stays
-            # upper-bound greedy; the bounds are valid whatever the sampling.
-            k_x, k_r = jax.random.split(jax.random.fold_in(k_a, 1))
-            plausible = out.q_upper >= jnp.max(out.q_lower, axis=-1, keepdims=True)
-            other = jax.random.categorical(k_r, jnp.where(plausible, 0.0, -jnp.inf), axis=-1)
-            explore = (rows > 0) & (jax.random.uniform(k_x, (trials,)) < cfg.explore) & \
-                jnp.any(plausible, axis=-1)
-            act = jnp.where(explore, other, act)
-        sel = lambda arr: jnp.take_along_axis(arr, act[:, None, None], axis=1)[:, 0]   # [B, L]
-        excess = (sel(out.succ_upper) - sel(out.succ_lower)
-                  - sel(out.succ_prob) * (thresh / gamma)[:, None])               # [B, L]
-        excess = jnp.maximum(excess, 0.0)
-        has = jnp.any(excess > 0, axis=-1)
-        pick = jax.random.categorical(k_o, jnp.log(jnp.where(has[:, None], excess, 1.0)), axis=-1)
-        nb = out.successors[rows, act, pick]                                # [B, Y]
-        nb = nb / jnp.maximum(nb.sum(-1, keepdims=True), 1e-30)
-        nx = pm.live_x[xin, act, pick]
-        active = c.active & (gap > thresh) & has
-        # In-place row writes (a select over the whole [T, B, Y] path would copy it each step).
-        path_x = c.path_x.at[t_safe].set(jnp.where(fwd, xin, c.path_x[t_safe]))
-        path_b = c.path_beliefs.at[t_safe].set(jnp.where(fwd, bin_, c.path_beliefs[t_safe]))
-        path_v = c.path_active.at[t_safe].set(jnp.where(fwd, c.active, c.path_active[t_safe]))
-        t_new = jnp.where(fwd, t + 1, t)
-        # Switch to the backward phase when every trial has stopped or the depth limit is hit;
-        # finish when the backward phase has backed up depth 0.
-        go_back = fwd & ((t_new >= depth) | (t_new >= c.state.depth_limit) | ~jnp.any(active))
-        phase = jnp.where(go_back, 1, jnp.where(~fwd & (t <= 0), 2, c.phase))
-        t_end = jnp.where(go_back, t_new, c.t_end)
-        return _Trials(phase=phase, t=t_new, t_end=t_end, x=jnp.where(fwd, nx, c.x),
-                       belief=jnp.where(fwd, nb, c.belief),
-                       active=jnp.where(fwd, active, c.active), path_x=path_x,
-                       path_beliefs=path_b, path_active=path_v, key=key, state=st)
-
-    init = _Trials(phase=jnp.asarray(0), t=jnp.asarray(0), t_end=jnp.asarray(0), x=x0, belief=b0,
+    init = _Trials(phase=jnp.int32(0), t=jnp.int32(0), t_end=jnp.int32(0), x=x0, belief=b0,
                    active=jnp.ones(trials, bool), path_x=jnp.zeros((depth, trials), jnp.int32),
                    path_beliefs=jnp.zeros((depth, trials, y_n), b0.dtype),
                    path_active=jnp.zeros((depth, trials), bool), key=key, state=st)
-    c = jax.lax.while_loop(lambda c: c.phase < 2, body, init)
+    c = jax.lax.while_loop(lambda c: c.phase < 2, lambda c: _trial_step(pm, eps_t, c, cfg), init)
     return c.state, c.t_end
+
+
+def _doubled_limit(limit: Array) -> Array:
+    """The depth limit after a round: doubled, saturating at 2^30 (a plain 2 * limit wraps
+    int32 after ~26 rounds and stops every trial at once)."""
+    return 2 * jnp.minimum(limit, _NO_DEPTH_LIMIT // 2)
+
+
+def _trial_step(pm: Prepared, eps_t: Array, c: _Trials, cfg: SolverConfig) -> _Trials:
+    """One iteration of a round's loop: a forward step of the B trials (phase 0) or the backup
+    of one path depth (phase 1); a no-op once the round is done (phase 2), so that `solve_batch`
+    can step variants whose rounds end at different times. eps_t [B] target gaps."""
+    single_x = pm.succ.shape[0] == 1
+    trials = cfg.trials
+    depth = cfg.depth if cfg.depth is not None else cfg.min_depth   # static: resolve first
+    gamma = pm.discount
+    rows = jnp.arange(trials)
+    running = c.phase < 2
+    fwd = c.phase == 0
+    t = jnp.where(fwd, c.t, c.t - 1)
+    t_safe = jnp.clip(t, 0, depth - 1)
+    xin = jnp.where(fwd, c.x, c.path_x[t_safe])
+    bin_ = jnp.where(fwd, c.belief, c.path_beliefs[t_safe])
+    vin = jnp.where(fwd, c.active, c.path_active[t_safe])
+    st = c.state
+    tol = st.improve_tol
+    out = jax.vmap(lambda xx, bb: _backup_point(pm, st, xx, bb, single_x, cfg))(xin, bin_)
+
+    # Backward phase: store the improved bounds (nothing is stored on the way down).
+    ok = _dedupe(xin, bin_, vin & ~fwd & running)
+    st = _insert_vectors(st, out.new_vector, bin_, out.new_action, xin,
+                         ok & (out.new_lower > out.lower_here + tol), out.new_children)
+    st = _insert_points(st, bin_, out.new_upper, xin, ok & (out.new_upper < out.upper_here - tol))
+
+    # Forward phase: record the node and choose the successor.
+    key, k_a, k_o = jax.random.split(c.key, 3)
+    thresh = eps_t * gamma ** (-t_safe.astype(bin_.dtype))               # [B]
+    gap = out.upper_here - out.lower_here
+    q_up = out.q_upper + 1e-6 * tol * jax.random.uniform(k_a, out.q_upper.shape)
+    act = jnp.argmax(q_up, axis=-1)                                     # [B]
+    if cfg.explore > 0:
+        # Parallel trials from one root would retrace one path: trials 1.. sometimes take
+        # another action that may still be optimal (upper Q >= best lower Q). Trial 0 stays
+        # upper-bound greedy; the bounds are valid whatever the sampling.
+        k_x, k_r = jax.random.split(jax.random.fold_in(k_a, 1))
+        plausible = out.q_upper >= jnp.max(out.q_lower, axis=-1, keepdims=True)
+        other = jax.random.categorical(k_r, jnp.where(plausible, 0.0, -jnp.inf), axis=-1)
+        explore = (rows > 0) & (jax.random.uniform(k_x, (trials,)) < cfg.explore) & \
+            jnp.any(plausible, axis=-1)
+        act = jnp.where(explore, other, act)
+    sel = lambda arr: jnp.take_along_axis(arr, act[:, None, None], axis=1)[:, 0]   # [B, L]
+    excess = jnp.maximum(sel(out.succ_upper) - sel(out.succ_lower)
+                         - sel(out.succ_prob) * (thresh / gamma)[:, None], 0.0)    # [B, L]
+    has = jnp.any(excess > 0, axis=-1)
+    pick = jax.random.categorical(k_o, jnp.log(jnp.where(has[:, None], excess, 1.0)), axis=-1)
+    nb = out.successors[rows, act, pick]                                # [B, Y]
+    nb = nb / jnp.maximum(nb.sum(-1, keepdims=True), 1e-30)
+    nx = pm.live_x[xin, act, pick]
+    active = c.active & (gap > thresh) & has
+    # In-place row writes (a select over the whole [T, B, Y] path would copy it each step).
+    path_x = c.path_x.at[t_safe].set(jnp.where(fwd, xin, c.path_x[t_safe]))
+    path_b = c.path_beliefs.at[t_safe].set(jnp.where(fwd, bin_, c.path_beliefs[t_safe]))
+    path_v = c.path_active.at[t_safe].set(jnp.where(fwd, c.active, c.path_active[t_safe]))
+    t_new = jnp.where(fwd, t + 1, t)
+    # Switch to the backward phase when every trial has stopped or the depth limit is hit;
+    # finish when the backward phase has backed up depth 0.
+    go_back = fwd & ((t_new >= depth) | (t_new >= c.state.depth_limit) | ~jnp.any(active))
+    phase = jnp.where(go_back, 1, jnp.where(~fwd & (t <= 0), 2, c.phase))
+    return _Trials(phase=jnp.where(running, phase, c.phase).astype(jnp.int32),
+                   t=jnp.where(running, t_new, c.t),
+                   t_end=jnp.where(go_back, t_new, c.t_end), x=jnp.where(fwd, nx, c.x),
+                   belief=jnp.where(fwd, nb, c.belief), active=jnp.where(fwd, active, c.active),
+                   path_x=path_x, path_beliefs=path_b, path_active=path_v, key=key, state=st)
 
 
 def step(prepared: Prepared, state: SolverState, key: Array,
@@ -796,7 +807,7 @@ def step(prepared: Prepared, state: SolverState, key: Array,
     start_p = _start_probs(prepared, state, config, lo_r, up_r, q_lo, q_up)
     eps = jnp.maximum(config.kappa * (upper - lower), 0.5 * state.target_gap).astype(jnp.float32)
     state, depth = _round(prepared, state, key, start_p, eps, config)
-    state = state.replace(depth_limit=2 * jnp.minimum(state.depth_limit, _NO_DEPTH_LIMIT // 2))
+    state = state.replace(depth_limit=_doubled_limit(state.depth_limit))
     return state, StepInfo(lower=lower, upper=upper, depth=depth, num_lower=state.num_lower,
                            num_upper=state.num_upper)
 
