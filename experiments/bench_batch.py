@@ -2,6 +2,7 @@
 
     python -m experiments.bench_batch --out DIR [--task vpr|rocksample|both] [--variants 256]
         [--steps 16] [--sequential 8] [--seq-timeout 30] [--cache-dir DIR]
+        [--point-cap P] [--vector-cap V]
 
 Tasks:
   vpr         paper 1's task (avr.vpr.task.build_momdp, refine 2: X = 18, Y = 4 route classes,
@@ -85,10 +86,12 @@ def run_task(name, models, params, args):
     cap = None if not args.vectors else (args.vectors, 2 * args.vectors)
     _log(f"{name}: solve_batch on {len(models)} variants, at most {args.steps} rounds of "
          f"{cfg.trials} trials of depth {cfg.depth}, capacity {cap or 'default'}, precision "
-         f"{args.precision}")
+         f"{args.precision}, point cap {args.point_cap}, vector cap {args.vector_cap} (None: "
+         f"solve_batch's defaults)")
     t0 = time.perf_counter()
     res = solve_batch(models, cfg, jax.random.key(args.seed), steps=args.steps,
-                      precision=args.precision, capacity=cap)
+                      precision=args.precision, capacity=cap, point_cap=args.point_cap,
+                      vector_cap=args.vector_cap)
     t_batch = time.perf_counter() - t0
     _log(f"{name}: batch {t_batch:.1f} s (setup {res.setup_s:.1f}, compile {res.compile_s:.1f}, "
          f"{int(np.max(res.rounds))} rounds); gap mean {np.mean(res.upper - res.lower):.4g}, "
@@ -120,6 +123,7 @@ def run_task(name, models, params, args):
     return dict(task=name, variants=n, steps=args.steps, rounds=int(np.max(res.rounds)),
                 rounds_per_variant=res.rounds.tolist(),
                 trials=cfg.trials, depth=cfg.depth, precision=args.precision,
+                point_cap=args.point_cap, vector_cap=args.vector_cap,
                 batch_s=round(t_batch, 2), batch_setup_s=round(res.setup_s, 2),
                 batch_compile_s=round(res.compile_s, 2),
                 sequential_measured=n_seq, sequential_indices=order,
@@ -153,6 +157,12 @@ def main(argv=None) -> int:
     ap.add_argument("--depth", type=int, default=32, help="trial depth (both tasks end early)")
     ap.add_argument("--vectors", type=int, default=0,
                     help="vector capacity (points: 2x); 0: solve_batch's default")
+    ap.add_argument("--point-cap", type=int, default=None,
+                    help="upper-bound points kept per owner in-graph (0: none; default: "
+                         "solve_batch's)")
+    ap.add_argument("--vector-cap", type=int, default=None,
+                    help="vectors a backup scans per owner before narrowing (0: none; default: "
+                         "solve_batch's)")
     ap.add_argument("--seq-timeout", type=float, default=30.0)
     ap.add_argument("--precision", type=float, default=1e-3)
     ap.add_argument("--seed", type=int, default=0)

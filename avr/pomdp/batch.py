@@ -3,8 +3,11 @@
 `solve` (avr.pomdp.solver) is an anytime host loop around one model. Sweeps (a grid of costs,
 sensor accuracies, discounts) instead want many variants of one *structure* solved together.
 `solve_batch` runs the same algorithm (trials guided by both bounds, backups of both bounds)
-as one jitted program: a `lax.fori_loop` over `steps` rounds of `vmap(step)` over the variants,
-with in-graph pruning at fixed capacity (`solver.compact`) when a buffer fills:
+as one jitted program: a `lax` loop over `steps` rounds of `vmap(step)` over the variants,
+with in-graph pruning between trial steps: a backup scans every vector and point of its
+successors' owners, so each owner's points are cut to the newest `point_cap` (`cap_points`)
+and the vectors best at no witness belief leave the owner's scan list (`narrow_vectors`) once
+it exceeds `vector_cap`; a full buffer is compacted (`solver.compact`):
 
     res = solve_batch([variant(c) for c in costs], SolverConfig(), jax.random.key(0), steps=64)
     res.lower, res.upper      # [M] bounds at b0 of every variant
@@ -39,7 +42,7 @@ from avr.pomdp.model import AlphaVectors, MOMDP, POMDP, ModelError, as_momdp
 from avr.pomdp.solver import (SolverConfig, SolverState, _Reduction, _Trials, _doubled_limit,
                               _trial_step, _blocks_pay, _resolve,
                               _root_values, _signature, _start_probs, _start_values,
-                              _to_flat_vectors,
+                              _to_flat_vectors, _pack_upper,
                               blocks_to_momdp, bounds_at_start, compact, export, init,
                               observed_blocks, step, trial_depth)
 
@@ -143,6 +146,93 @@ def _batched_bounds(pm: Prepared, axes: Prepared):
     return blind, q.max(1)
 
 
+def _point_keep(st: SolverState, per_owner: int) -> Array:
+    """In-graph, one variant: the newest `per_owner` upper-bound points of each owner, plus at
+    every start node the point that sets the sawtooth there (so the bound at b0 never rises:
+    the rule of solver._newest_points). Any subset of points is a valid upper bound. Cost
+    O(X U + R U Y) (the owner index tables give each point's age within its owner; no U x U
+    matrix as in solver._newest_keep). -> [U] bool."""
+    u_cap = st.upper_beliefs.shape[0]
+    used = jnp.arange(u_cap) < st.num_upper
+    if st.upper_index.shape[0] == 1:          # X = 1: the flat buffer is the owner's list
+        keep = used & (jnp.arange(u_cap) >= st.num_upper - per_owner)
+    else:   # slot s of owner x holds its s-th point (insertion and packing keep the order)
+        cnt = st.upper_count[:, None]                                          # [X, 1]
+        slot = jnp.arange(st.upper_index.shape[1])[None, :]                    # [1, U]
+        ok = (slot < cnt) & (slot >= cnt - per_owner)                          # [X, U]
+        keep = jnp.zeros(u_cap, bool).at[jnp.where(ok, st.upper_index, u_cap)].set(
+            True, mode="drop")
+    ratio = jnp.min(st.start_beliefs[:, None, :] * st.upper_inverse[None]
+                    + st.upper_infinite[None], -1)                             # [R, U]
+    own = st.upper_owner
+    term = jnp.where(used[None] & (own[None] == st.start_x[:, None]) & jnp.isfinite(ratio),
+                     ratio * (st.upper_values - st.upper_corner)[None], jnp.inf)
+    i = jnp.argmin(term, axis=1)
+    hit = jnp.take_along_axis(term, i[:, None], 1)[:, 0] < 0
+    return keep.at[jnp.where(hit, i, u_cap)].set(True, mode="drop")
+
+
+def _active_keep(st: SolverState, window: int, point_window: int) -> Array:
+    """In-graph, one variant (X > 1): which of each owner's scanned lower-bound vectors (the
+    first `window` slots of its index list) are best, among that owner's scanned vectors, at
+    some witness belief: the creation beliefs of those vectors, the owner's newest
+    `point_window` upper-bound points and the start nodes it owns. Slots beyond the window are
+    kept. -> [X, N] bool over the index table's slots (False beyond each owner's count)."""
+    x_n, c_all = st.lower_index.shape
+    c = min(window, c_all)
+    cnt = st.lower_count                                                       # [X]
+    slot = jnp.arange(c_all)[None, :]                                          # [1, N]
+    used = slot < cnt[:, None]                                                 # [X, N]
+    ids = st.lower_index[:, :c]                                                # [X, C]
+    ok_v = used[:, :c]
+    vals = st.lower_values[ids]                                                # [X, C, Y]
+    # witnesses per owner: the vectors' creation beliefs and the newest points
+    cp = min(point_window, st.upper_index.shape[1])
+    p_slot = st.upper_count[:, None] - cp + jnp.arange(cp)[None, :]            # [X, CP]
+    ok_p = p_slot >= 0
+    p_ids = st.upper_index[jnp.arange(x_n)[:, None], jnp.maximum(p_slot, 0)]   # [X, CP]
+    wit = jnp.concatenate([st.lower_beliefs[ids], st.upper_beliefs[p_ids]], 1)  # [X, W, Y]
+    ok_w = jnp.concatenate([ok_v, ok_p], 1)                                    # [X, W]
+    score = jnp.einsum("xwy,xcy->xwc", wit, vals)                              # [X, W, C]
+    score = jnp.where(ok_v[:, None, :], score, -jnp.inf)
+    best = jnp.argmax(score, -1)                                               # [X, W]
+    hit = jnp.zeros((x_n, c), bool).at[
+        jnp.where(ok_w, jnp.arange(x_n)[:, None], x_n), best].set(True, mode="drop")
+    # the start nodes: their best vector stays scanned, so the bound at b0 is unchanged
+    sx = st.start_x
+    s_sc = jnp.einsum("ry,rcy->rc", st.start_beliefs, vals[sx])                 # [R, C]
+    s_best = jnp.argmax(jnp.where(ok_v[sx], s_sc, -jnp.inf), -1)
+    hit = hit.at[jnp.where(jnp.any(ok_v[sx], -1), sx, x_n), s_best].set(True, mode="drop")
+    keep = jnp.concatenate([hit & ok_v, used[:, c:]], 1) if c < c_all else hit & ok_v
+    return keep
+
+
+def narrow_vectors(st: SolverState, window: int, point_window: int) -> SolverState:
+    """One variant: take the lower-bound vectors that are best at no witness belief
+    (`_active_keep`) off the owners' index lists, which is all a backup scans. They stay in
+    the buffer (rows < num_lower, with their children): the exported policy is still closed
+    under children and `export` prunes as for `solve`. Any subset of lower-bound vectors is a
+    valid lower bound; the one setting it at each start node stays. X = 1 (no index lists):
+    unchanged. Traceable."""
+    if st.lower_index.shape[0] == 1:
+        return st
+    keep = _active_keep(st, window, point_window)                              # [X, N]
+    rank = jnp.cumsum(keep, 1) - 1
+    x_n, c_all = keep.shape
+    index = jnp.zeros_like(st.lower_index).at[
+        jnp.where(keep, jnp.arange(x_n)[:, None], x_n), rank].set(st.lower_index, mode="drop")
+    return st.replace(lower_index=index, lower_count=jnp.sum(keep, 1).astype(jnp.int32))
+
+
+def cap_points(st: SolverState, per_owner: int) -> SolverState:
+    """One variant's upper-bound points cut to the newest `per_owner` per owner (and those
+    setting the bound at the start nodes), repacked in order. Traceable."""
+    x_n = st.corner.shape[0]
+    upper = _pack_upper(st.upper_beliefs, st.upper_values, st.upper_owner,
+                        _point_keep(st, per_owner), st.upper_beliefs.shape[0], x_n, st.corner)
+    return st.replace(**upper)
+
+
 # ----------------------------------------------------------------------------------------------
 # The batched round. `vmap(step)` vmaps the round's while_loop, whose trip count differs between
 # variants: JAX then turns every iteration into select(still running, new carry, old carry) over
@@ -206,15 +296,26 @@ def _restart(pm: Prepared, d_i, steps: Array, precision: Array, cfg: SolverConfi
 
 
 def drive(pm: Prepared, states: SolverState, base: Array, steps: Array, precision: Array,
-          config: SolverConfig, capacity, compaction: bool = True):
+          config: SolverConfig, capacity, compaction: bool = True, point_cap: int = 0,
+          vector_cap: int = 0):
     """Up to `steps` rounds of every variant, each variant starting its next round as soon as
     its last one ends (no variant waits for the slowest trial of the batch), until it has run
     `steps` rounds or its gap at b0 is within precision. Round r of variant i is
     `solver.step(pm_i, state_i, fold_in(base[i], r), config)` exactly, as long as no buffer
-    fills; a full buffer is compacted in-graph (`solver.compact`) between trial steps.
+    fills and no owner holds more than 2 * point_cap points; a full buffer is compacted in-graph
+    (`solver.compact`) between trial steps.
     compaction=False leaves the compaction out of the program (smaller, faster to compile): only
     for capacities no budget of `steps` rounds can fill (`_fits`); an insertion that finds no
     room is dropped either way (the bounds stay valid).
+    point_cap > 0: when some owner of a variant holds more than 2 * point_cap upper-bound points
+    they are cut back to the newest point_cap per owner (`cap_points`: those setting the bound
+    at the start nodes stay, so the bound at b0 never rises). A backup's sawtooth scans every
+    point of its successors' owners, and under vmap each trial step costs the batch's most
+    crowded owner: on the VPR task one owner gathered ~1,700 points in 80 rounds while most
+    held < 200 (docs/performance.md).
+    vector_cap > 0: likewise, when some owner's index list (the vectors a backup scans) holds
+    more than vector_cap vectors, those best at no witness belief leave it (`narrow_vectors`;
+    they stay in the buffer for the policy's children).
     Traceable; config resolved. -> (states, lower [M], upper [M] at b0, rounds [M])."""
     axes = batch_axes(pm)
     m_n = base.shape[0]
@@ -232,40 +333,78 @@ def drive(pm: Prepared, states: SolverState, base: Array, steps: Array, precisio
         return (st.num_lower + trials > config.fill_ratio * n_cap) | \
             (st.num_upper + trials > config.fill_ratio * u_cap) | st.overflow
 
-    def prune(st):
-        full = full_of(st)
+    def crowded(st):   # some owner holds more than 2 * point_cap points
+        return jnp.max(st.upper_count, axis=-1) + trials > 2 * point_cap
 
-        def go(s):
-            # one variant at a time (lax.map, not vmap): compaction's witness scores are a
-            # [N + U, N] matrix per variant, O(M cap^2) memory if vmapped (34.7 GB for 256 VPR
-            # variants at (2048, 4096))
-            pruned = jax.lax.map(lambda x: compact(x, config), s)
-            pick = lambda a, b: jnp.where(full.reshape((m_n,) + (1,) * (a.ndim - 1)), a, b)
-            return jax.tree_util.tree_map(pick, pruned, s)
-        return jax.lax.cond(jnp.any(full), go, lambda s: s, st)
+    def wide(st, lim):  # some owner's index list holds more than lim (>= vector_cap) vectors
+        return jnp.max(st.lower_count, axis=-1) + trials > lim
+
+    def fixable(st):   # what pruning may fail to cure (then the variant is "stuck" till later)
+        out = jnp.zeros(st.num_lower.shape, bool)
+        if compaction:
+            out = out | full_of(st)
+        if point_cap:
+            out = out | crowded(st)
+        return out
+
+    def needs(st, lim):
+        out = fixable(st)
+        if vector_cap:
+            out = out | wide(st, lim)
+        return out
+
+    def prune(st, lim):
+        # one variant at a time (lax.map, not vmap): inside the map the branches are real, so
+        # only the variants that need it are pruned, and compaction's witness scores (a
+        # [N + U, N] matrix per variant) need O(cap^2) memory, not O(M cap^2) (34.7 GB for 256
+        # VPR variants at (2048, 4096))
+        def one_variant(args):
+            s, l = args
+            if compaction:
+                s = jax.lax.cond(full_of(s), lambda v: compact(v, config), lambda v: v, s)
+            if point_cap:
+                s = jax.lax.cond(crowded(s), lambda v: cap_points(v, point_cap), lambda v: v, s)
+            if vector_cap:
+                # Narrowed, the lists get room again before the next narrowing: at least
+                # vector_cap, and twice what the witnesses kept, so a variant whose vectors are
+                # all still best somewhere is narrowed only after its lists have doubled.
+                def narrow(v):
+                    v = narrow_vectors(v, 4 * vector_cap, pw)
+                    c = jnp.max(v.lower_count)
+                    return v, jnp.maximum(jnp.maximum(2 * c, c + 2 * trials),
+                                          vector_cap).astype(jnp.int32)
+                pw = 2 * point_cap if point_cap else s.upper_index.shape[-1]
+                s, l = jax.lax.cond(wide(s, l), narrow, lambda v: (v, l), s)
+            return s, l
+        return jax.lax.cond(jnp.any(needs(st, lim)), lambda a: jax.lax.map(one_variant, a),
+                            lambda a: a, (st, lim))
 
     more = lambda d: jnp.any(d.trials.phase < 2) | jnp.any(
         d.run & (d.rounds < steps) & (d.upper - d.lower > precision))
 
     def trial_steps(carry):
-        d, stuck = carry
+        d, stuck, lim = carry
         d = restart(pm, d)
-        return d._replace(trials=one(pm, d.eps_t, d.trials)), stuck
+        return d._replace(trials=one(pm, d.eps_t, d.trials)), stuck, lim
 
-    def epoch(d):
-        # Buffers are compacted between epochs, not inside the trial loop: a lax.cond there
+    def epoch(carry):
+        # Buffers are pruned between epochs, not inside the trial loop: a lax.cond there
         # would copy every variant's buffers on each trial step. A variant that compaction
-        # cannot free is "stuck": it goes on dropping insertions (bounds stay valid).
-        st = prune(d.trials.state)
+        # (or the point cap) cannot free is "stuck" until the next epoch: it goes on dropping
+        # insertions (bounds stay valid).
+        d, lim = carry
+        st, lim = prune(d.trials.state, lim)
         d = d._replace(trials=d.trials._replace(state=st))
-        go_on = lambda c: more(c[0]) & ~jnp.any(full_of(c[0].trials.state) & ~c[1])
-        return jax.lax.while_loop(go_on, trial_steps, (d, full_of(st)))[0]
+        go_on = lambda c: more(c[0]) & ~jnp.any(needs(c[0].trials.state, c[2]) & ~c[1])
+        d = jax.lax.while_loop(go_on, trial_steps, (d, fixable(st), lim))[0]
+        return d, lim
 
-    if compaction:
-        d = jax.lax.while_loop(more, epoch, restart(pm, d))
+    lim0 = jnp.full(m_n, vector_cap, jnp.int32)
+    if compaction or point_cap or vector_cap:
+        d = jax.lax.while_loop(lambda c: more(c[0]), epoch, (restart(pm, d), lim0))[0]
     else:
         d = jax.lax.while_loop(lambda c: more(c[0]), trial_steps,
-                               (restart(pm, d), jnp.zeros(m_n, bool)))[0]
+                               (restart(pm, d), jnp.zeros(m_n, bool), lim0))[0]
     states = d.trials.state
     # A last round not yet seen by `_restart` doubles the limit too.
     dl = states.depth_limit
@@ -274,15 +413,17 @@ def drive(pm: Prepared, states: SolverState, base: Array, steps: Array, precisio
     return states, lower, upper, d.rounds
 
 
-@partial(jax.jit, static_argnames=("config", "capacity", "compaction"))
+@partial(jax.jit, static_argnames=("config", "capacity", "compaction", "point_cap", "vector_cap"))
 def _run(pm: Prepared, blind: Array, corner: Array, key: Array, precision: Array, steps: Array, *,
-         config: SolverConfig, capacity, compaction: bool = True):
+         config: SolverConfig, capacity, compaction: bool = True, point_cap: int = 0,
+         vector_cap: int = 0):
     """init, then `drive`; -> (states [M, ...], lower [M], upper [M], rounds [M])."""
     axes = batch_axes(pm)
     states = jax.vmap(lambda p, b, c: init(p, config, blind=b, corner=c, capacity=capacity,
                                            precision=precision), in_axes=(axes, 0, 0))(pm, blind, corner)
     base = jax.random.split(key, blind.shape[0])
-    return drive(pm, states, base, steps, precision, config, capacity, compaction)
+    return drive(pm, states, base, steps, precision, config, capacity, compaction, point_cap,
+                 vector_cap)
 
 
 def _shard(tree, axes, mesh):
@@ -297,12 +438,15 @@ def _shard(tree, axes, mesh):
 
 def solve_batch(models: Sequence, config: Optional[SolverConfig] = None, key=None, *,
                 steps: int = 64, precision: float = 1e-3, capacity=None,
-                shard: bool = False) -> BatchResult:
+                shard: bool = False, point_cap: Optional[int] = None,
+                vector_cap: Optional[int] = None) -> BatchResult:
     """Solve M same-structure variants together: `steps` rounds of the solver's `step`, vmapped
     over the variants inside one jitted program. models: a sequence of POMDPs or of MOMDPs (or
     one stacked model). Returns each variant's AlphaVectors (with actions and owners: they feed
     `simulate` and `.policy` export) and its lower / upper bound at b0 (valid bounds whatever
-    `steps` is). Root splits (`solve` on TagAvoid-like b0) are not done here."""
+    `steps` is). Root splits (`solve` on TagAvoid-like b0) are not done here.
+    point_cap / vector_cap (None: 32 / 64; 0: off): the in-graph caps of `drive` on the
+    upper-bound points per owner and on the vectors a backup scans per owner."""
     t0 = time.perf_counter()
     config = SolverConfig() if config is None else config
     key = jax.random.key(0) if key is None else key
@@ -333,12 +477,22 @@ def solve_batch(models: Sequence, config: Optional[SolverConfig] = None, key=Non
         # Compiled ahead of time (its cost reported apart) and kept per signature; steps is
         # traced, so one compilation serves every budget.
         args = (pm, blind, corner, key, jnp.float32(precision), jnp.int32(steps))
-        sig = (_signature(*args, config), capacity, compaction, bool(shard), len(jax.devices()))
+        point_cap = _DEFAULT_POINT_CAP if point_cap is None else int(point_cap)
+        if point_cap and point_cap < 2 * config.trials:
+            raise ValueError(f"solve_batch: point_cap {point_cap} must be 0 (no cap) or at least "
+                             f"2 * trials = {2 * config.trials}")
+        vector_cap = _DEFAULT_VECTOR_CAP if vector_cap is None else int(vector_cap)
+        if vector_cap and vector_cap < 2 * config.trials:
+            raise ValueError(f"solve_batch: vector_cap {vector_cap} must be 0 (no cap) or at least "
+                             f"2 * trials = {2 * config.trials}")
+        sig = (_signature(*args, config), capacity, compaction, point_cap, vector_cap, bool(shard),
+               len(jax.devices()))
         t_c = time.perf_counter()
         exe = _COMPILED.get(sig)
         if exe is None:
             exe = _COMPILED[sig] = _run.lower(*args, config=config, capacity=capacity,
-                                              compaction=compaction).compile()
+                                              compaction=compaction, point_cap=point_cap,
+                                              vector_cap=vector_cap).compile()
         t_compile = time.perf_counter() - t_c
         states, lower, upper, rounds = jax.block_until_ready(exe(*args))
     host = jax.device_get(states)
@@ -357,6 +511,12 @@ def solve_batch(models: Sequence, config: Optional[SolverConfig] = None, key=Non
                        rounds=np.asarray(rounds, np.int64),
                        setup_s=t_setup, compile_s=t_compile)
 
+
+# Default caps (`drive`'s point_cap / vector_cap; 0: none), chosen on the VPR task (Y = 4):
+# 8 variants x 48 rounds 8.6 s -> 3.9 s with lower bounds within 0.03% of the uncapped run's
+# (docs/performance.md).
+_DEFAULT_POINT_CAP = 32
+_DEFAULT_VECTOR_CAP = 64
 
 # Compiled in-graph loops by (argument shapes, config, capacity, sharding): a second call on a
 # same-shape batch compiles nothing.
