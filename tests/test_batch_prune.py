@@ -19,9 +19,10 @@ from test_solver import exact_vi, momdp_as_pomdp, random_momdp, vi_error
 CFG = SolverConfig(trials=4, depth=16)
 
 
-def fabricated(seed=0, n=40, m=50, x_n=3, y_n=3):
+def fabricated(seed=0, n=40, m=50, x_n=3, y_n=3, one_belief=False):
     """A solver state of a random MOMDP (X = 3, Y = 3) holding n random vectors and m random
-    points with random owners, and the host arrays it was built from."""
+    points with random owners, and the host arrays it was built from. one_belief: every vector
+    was created at the uniform belief (then the points are the witnesses that matter)."""
     rng = np.random.default_rng(seed)
     model = random_momdp(seed, x=x_n, y=y_n)
     pm = prepare(model)
@@ -30,6 +31,8 @@ def fabricated(seed=0, n=40, m=50, x_n=3, y_n=3):
     vec = (rng.normal(size=(n, y_n)).astype(np.float32),
            norm(rng.random((n, y_n)) ** 2).astype(np.float32),
            rng.integers(0, 2, n).astype(np.int32), rng.integers(0, x_n, n).astype(np.int32))
+    if one_belief:
+        vec = (vec[0], np.full((n, y_n), 1.0 / y_n, np.float32)) + vec[2:]
     corner = np.asarray(st.corner, np.float64)
     pb = norm(rng.random((m, y_n)) ** 2 * (rng.random((m, y_n)) > 0.2) + 1e-3)
     po = rng.integers(0, x_n, m).astype(np.int32)
@@ -63,9 +66,12 @@ def numpy_narrow(st, vec, pts, window, point_window):
     return out
 
 
-@pytest.mark.parametrize("seed,window,point_window", [(0, 64, 64), (1, 8, 5), (2, 4, 64)])
-def test_narrow_vectors_matches_numpy_and_keeps_the_bounds_at_b0(seed, window, point_window):
-    pm, st, vec, pts = fabricated(seed)
+@pytest.mark.parametrize("seed,window,point_window,one_belief",
+                         [(0, 64, 64, False), (1, 8, 5, False), (2, 4, 64, False),
+                          (5, 64, 6, True)])
+def test_narrow_vectors_matches_numpy_and_keeps_the_bounds_at_b0(seed, window, point_window,
+                                                                 one_belief):
+    pm, st, vec, pts = fabricated(seed, one_belief=one_belief)
     out = jax.jit(narrow_vectors, static_argnums=(1, 2))(st, window, point_window)
     want = numpy_narrow(st, vec, pts, window, point_window)
     assert _index_lists(out) == want

@@ -513,8 +513,8 @@ def solve_batch(models: Sequence, config: Optional[SolverConfig] = None, key=Non
 
 
 # Default caps (`drive`'s point_cap / vector_cap; 0: none), chosen on the VPR task (Y = 4):
-# 8 variants x 48 rounds 8.6 s -> 3.9 s with lower bounds within 0.03% of the uncapped run's
-# (docs/performance.md).
+# 8 variants x 48 rounds 8.6 s -> 3.9 s, lower bounds at b0 within 0.08% (of solve's value)
+# of the uncapped run's (docs/performance.md).
 _DEFAULT_POINT_CAP = 32
 _DEFAULT_VECTOR_CAP = 64
 
