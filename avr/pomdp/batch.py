@@ -27,6 +27,7 @@ N alpha vectors, U upper-bound points.
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from functools import partial
@@ -110,25 +111,41 @@ def reduce_batch(models, config: SolverConfig):
 
 
 def default_capacity(config: SolverConfig, y_n: int, a_n: int = 0, x_n: int = 0,
-                     steps: Optional[int] = None):
+                     steps: Optional[int] = None, point_cap: int = 0):
     """(N, U) for a batch. With the round budget `steps` (and A, X): room for every insertion the
     budget can make (A * X blind vectors + steps * trials * depth), so that no buffer can fill
     and the program needs no in-graph compaction, as long as that fits config.max_vectors /
-    max_points; else room for four rounds of insertions (at least 1024 vectors)."""
+    max_points; else room for four rounds of insertions (at least 1024 vectors). With a point
+    cap (`drive`) no owner holds more than 2 * point_cap points, so the points need no more
+    room than `_point_room`."""
     per_round = config.trials * config.depth
     pow2 = lambda n: 1 << max(int(n) - 1, 1).bit_length()
     if steps is not None:
-        n_cap, u_cap = pow2(a_n * x_n + steps * per_round), pow2(steps * per_round)
+        u_need = steps * per_round
+        if point_cap and x_n:
+            u_need = min(u_need, _point_room(config, x_n, point_cap))
+        n_cap, u_cap = pow2(a_n * x_n + steps * per_round), pow2(u_need)
         if n_cap <= config.max_vectors and u_cap <= config.max_points:
             return n_cap, u_cap
     n_cap = pow2(max(4 * per_round, 1024))
     return n_cap, 2 * n_cap
 
 
-def _fits(capacity, config: SolverConfig, a_n: int, x_n: int, steps: int) -> bool:
+def _point_room(config: SolverConfig, x_n: int, point_cap: int) -> int:
+    """Most points a variant can hold under a point cap: 2 * point_cap per owner (the cap
+    fires before a trial step could pass it), one more per owner for the start nodes' points,
+    over the fill ratio (full_of), plus one trial step."""
+    return int(math.ceil((x_n * (2 * point_cap + 1) + 2 * config.trials) / config.fill_ratio))
+
+
+def _fits(capacity, config: SolverConfig, a_n: int, x_n: int, steps: int,
+          point_cap: int = 0) -> bool:
     """No buffer can fill within `steps` rounds (so compaction is never needed)."""
     per_round = config.trials * config.depth
-    return capacity[0] >= a_n * x_n + steps * per_round and capacity[1] >= steps * per_round
+    u_need = steps * per_round
+    if point_cap and x_n:
+        u_need = min(u_need, _point_room(config, x_n, point_cap))
+    return capacity[0] >= a_n * x_n + steps * per_round and capacity[1] >= u_need
 
 
 def _batched_bounds(pm: Prepared, axes: Prepared):
@@ -354,12 +371,13 @@ def drive(pm: Prepared, states: SolverState, base: Array, steps: Array, precisio
         return out
 
     def prune(st, lim):
-        # one variant at a time (lax.map, not vmap): inside the map the branches are real, so
-        # only the variants that need it are pruned, and compaction's witness scores (a
-        # [N + U, N] matrix per variant) need O(cap^2) memory, not O(M cap^2) (34.7 GB for 256
-        # VPR variants at (2048, 4096))
-        def one_variant(args):
-            s, l = args
+        # One flagged variant at a time, written back in place (dynamic_update_index of a loop
+        # carry): inside the loop the branches are real, so only the variants that need it are
+        # pruned; compaction's witness scores (a [N + U, N] matrix per variant) need O(cap^2)
+        # memory, not O(M cap^2) (34.7 GB for 256 VPR variants at (2048, 4096)); and no pass
+        # rewrites every variant's buffers (a lax.map over all M did: ~900 MB per pass for
+        # 256 VPR variants, which made the caps cost more than they saved).
+        def one_variant(s, l):
             if compaction:
                 s = jax.lax.cond(full_of(s), lambda v: compact(v, config), lambda v: v, s)
             if point_cap:
@@ -376,8 +394,20 @@ def drive(pm: Prepared, states: SolverState, base: Array, steps: Array, precisio
                 pw = 2 * point_cap if point_cap else s.upper_index.shape[-1]
                 s, l = jax.lax.cond(wide(s, l), narrow, lambda v: (v, l), s)
             return s, l
-        return jax.lax.cond(jnp.any(needs(st, lim)), lambda a: jax.lax.map(one_variant, a),
-                            lambda a: a, (st, lim))
+
+        flags = needs(st, lim)
+        order = jnp.nonzero(flags, size=m_n, fill_value=0)[0]
+
+        def body(j, carry):
+            s_all, l_all = carry
+            i = order[j]
+            s_i = jax.tree_util.tree_map(
+                lambda a: jax.lax.dynamic_index_in_dim(a, i, 0, keepdims=False), s_all)
+            s_i, l_i = one_variant(s_i, l_all[i])
+            s_all = jax.tree_util.tree_map(
+                lambda a, b: jax.lax.dynamic_update_index_in_dim(a, b, i, 0), s_all, s_i)
+            return s_all, l_all.at[i].set(l_i)
+        return jax.lax.fori_loop(0, jnp.sum(flags).astype(jnp.int32), body, (st, lim))
 
     more = lambda d: jnp.any(d.trials.phase < 2) | jnp.any(
         d.run & (d.rounds < steps) & (d.upper - d.lower > precision))
@@ -456,12 +486,15 @@ def solve_batch(models: Sequence, config: Optional[SolverConfig] = None, key=Non
         y_n = pm.reward.shape[-1]
         config = _resolve(config, float(np.max(np.asarray(pm.discount))), y_n)
         a_n, x_n = pm.reward.shape[-3:-1]
-        capacity = tuple(default_capacity(config, y_n, a_n, x_n, int(steps)) if capacity is None
-                         else capacity)
-        compaction = not _fits(capacity, config, a_n, x_n, int(steps))
-        if capacity[0] < 2 * config.trials * config.depth or capacity[1] < 2 * config.trials * config.depth:
+        point_cap = _DEFAULT_POINT_CAP if point_cap is None else int(point_cap)
+        capacity = tuple(default_capacity(config, y_n, a_n, x_n, int(steps), point_cap)
+                         if capacity is None else capacity)
+        compaction = not _fits(capacity, config, a_n, x_n, int(steps), point_cap)
+        two = 2 * config.trials * config.depth
+        u_min = min(two, _point_room(config, x_n, point_cap)) if point_cap else two
+        if capacity[0] < two or capacity[1] < u_min:
             raise ValueError(f"solve_batch: capacity {capacity} must hold two rounds "
-                             f"(2 * trials * depth = {2 * config.trials * config.depth})")
+                             f"(2 * trials * depth = {two} vectors, {u_min} points)")
         axes = batch_axes(pm)
         m_n = len(momdps)
         if shard:
@@ -477,7 +510,6 @@ def solve_batch(models: Sequence, config: Optional[SolverConfig] = None, key=Non
         # Compiled ahead of time (its cost reported apart) and kept per signature; steps is
         # traced, so one compilation serves every budget.
         args = (pm, blind, corner, key, jnp.float32(precision), jnp.int32(steps))
-        point_cap = _DEFAULT_POINT_CAP if point_cap is None else int(point_cap)
         if point_cap and point_cap < 2 * config.trials:
             raise ValueError(f"solve_batch: point_cap {point_cap} must be 0 (no cap) or at least "
                              f"2 * trials = {2 * config.trials}")
