@@ -396,3 +396,51 @@ def test_rocksample_4_4_converges(benchmarks_dir):
     assert res.lower <= res.upper + 1e-4
     assert abs(res.lower - 17.9245) < 0.01
     assert res.upper - res.lower < 0.02
+
+
+
+def test_vector_pruning_at_growth_is_lossless_at_witnesses_and_closed():
+    """SolverConfig.prune_vectors (on by default): a growth-triggered prune (`_ensure_room`,
+    prune=True) also prunes the vectors, not only the points. Against a NumPy reference on a
+    state after 12 rounds of the hidden ring (step costs, a -5 wrong answer): the kept
+    vectors are a subset with the same best value at every witness (vector beliefs, points,
+    start nodes), closed under children; with the flag off the vectors are left as they are."""
+    import dataclasses
+
+    import jax
+    model = hidden_ring(x_n=4, discount=0.9)
+    momdp, red = solver_mod.reduce_model(model)
+    pm = prepare(momdp)
+    base = SolverConfig(prune_min=8, prune_growth=1.1, trials=4, depth=32)
+    st = solver_mod.init(pm, base, starts=solver_mod._root_starts(pm, red), capacity=(4096, 4096))
+    key = jax.random.key(0)
+    for _ in range(12):
+        key, sub = jax.random.split(key)
+        st, _ = solver_mod.step(pm, st, sub, base)
+    assert not bool(st.overflow)
+    vec, pts = solver_mod._host_contents(st)
+    lv, lb, _, lo, lc = vec
+    n = len(lo)
+    assert n > 40
+    wit_b = np.concatenate([lb, pts[0], np.asarray(st.start_beliefs)])
+    wit_x = np.concatenate([lo, pts[2], np.asarray(st.start_x)])
+    for pv in (False, True):
+        cfg = dataclasses.replace(base, prune_vectors=pv)
+        out = solver_mod._ensure_room(pm, st, cfg, per_round=8, prune=True)
+        v2, _ = solver_mod._host_contents(out)
+        if not pv:
+            np.testing.assert_array_equal(v2[0], lv)
+            continue
+        m = len(v2[3])
+        assert m < n
+        # subset: every kept vector is one of the originals (same owner)
+        for val, own in zip(v2[0], v2[3]):
+            assert np.any(np.all(lv[lo == own] == val, axis=1))
+        # lossless at every witness belief, per owner
+        for b, x in zip(wit_b, wit_x):
+            best_all = np.max(lv[lo == x] @ b)
+            best_kept = np.max(v2[0][v2[3] == x] @ b)
+            assert best_kept >= best_all - 1e-6 * max(1.0, abs(best_all))
+        # closed under children: every child index points at a kept vector
+        kids = v2[4]
+        assert np.all((kids == -1) | ((kids >= 0) & (kids < m)))

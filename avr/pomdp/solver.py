@@ -91,9 +91,13 @@ class SolverConfig:
     chunk: int = 32
     # Upper-bound points are capped (owner_points per owner) whenever the number of vectors or
     # points has grown prune_growth-fold since the last time (and exceeds prune_min): a backup's
-    # cost is linear in the number of stored points. Vectors are pruned only when full.
+    # cost is linear in the number of stored points.
     prune_growth: float = 1.5
     prune_min: int = 64
+    # Also prune the vectors at every such growth (to the witnesses, closed under children),
+    # not only when their buffer is full: a backup's lower-bound scan costs rows x vectors x Y,
+    # and the time saved goes into the upper bound's points (docs/solver.md, session 8).
+    prune_vectors: bool = True
     # A backup evaluates the sawtooth at every successor row (x', o) while rows x Y <=
     # saw_entries (0: always), else at the rows where the corner interpolation b . corner is
     # loosest (largest b . corner - lower bound), saw_entries / Y of them, and b . corner at the
@@ -106,9 +110,15 @@ class SolverConfig:
     # tier_saw_rows (0: no limit beyond saw_entries).
     tier_saw_rows: int = 0
     # Upper-bound points kept per owner when capping (0: no limit): owner_points, but no more
-    # than owner_point_entries / Y (at least owner_points_min): a sawtooth row costs points x Y.
-    owner_points: int = 256
-    owner_point_entries: int = 1 << 14
+    # than owner_point_entries / Y^2 (at least owner_points_min). A sawtooth row costs points x Y,
+    # and where Y is large the lower bound's vectors cost Y each as well, so the cap falls with
+    # Y^2: 4096 points up to Y = 181, 2048 at Y = 256, 32 at Y = 2048 (RockSample_11_11, whose
+    # lower bound fell from 20.90 to 19.39-20.62 at 128-512 points). The rule is empirical,
+    # measured on the 14 shared files (docs/solver.md, session 8); until then it was 256 points,
+    # at most 1 << 14 / Y: too few for the upper bound to reach SARSOP's on Hallway, Hallway2
+    # and RockSample_5_7.
+    owner_points: int = 4096
+    owner_point_entries: int = 1 << 27
     owner_points_min: int = 32
     # A flat POMDP is solved as the MOMDP of its observed blocks when the largest block is at
     # least this many times smaller than the state space.
@@ -139,7 +149,7 @@ class SolverConfig:
         if not self.owner_points:
             return 0
         return int(min(self.owner_points,
-                       max(self.owner_points_min, self.owner_point_entries // max(y_n, 1))))
+                       max(self.owner_points_min, self.owner_point_entries // max(y_n, 1) ** 2)))
 
 
 def trial_depth(config: SolverConfig, discount: float, y_n: int = 1) -> int:
@@ -1759,7 +1769,7 @@ def _ensure_room(pm: Prepared, st: SolverState, config: SolverConfig, per_round:
         pts = _prune_points(pts, corner)
     if (need_p or prune) and config.owner_points:
         pts = _newest_points(pts, config.owner_point_cap(corner.shape[1]), starts, corner)
-    if need_l or overflow:
+    if need_l or overflow or (prune and config.prune_vectors):
         # Vectors are pruned only when their buffer is full: the greedy policy needs vectors at
         # beliefs that are no witness (pruning every 1.5x growth made TagAvoid.pomdp's policy
         # simulate to -15 against a lower bound of -6; without it, -5.9 against -5.8).
