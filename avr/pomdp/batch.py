@@ -475,7 +475,7 @@ def solve_batch(models: Sequence, config: Optional[SolverConfig] = None, key=Non
     one stacked model). Returns each variant's AlphaVectors (with actions and owners: they feed
     `simulate` and `.policy` export) and its lower / upper bound at b0 (valid bounds whatever
     `steps` is). Root splits (`solve` on TagAvoid-like b0) are not done here.
-    point_cap / vector_cap (None: 32 / 64; 0: off): the in-graph caps of `drive` on the
+    point_cap / vector_cap (None: 32 / 64 when Y <= 8, else off; 0: off): the in-graph caps of `drive` on the
     upper-bound points per owner and on the vectors a backup scans per owner."""
     t0 = time.perf_counter()
     config = SolverConfig() if config is None else config
@@ -486,7 +486,13 @@ def solve_batch(models: Sequence, config: Optional[SolverConfig] = None, key=Non
         y_n = pm.reward.shape[-1]
         config = _resolve(config, float(np.max(np.asarray(pm.discount))), y_n)
         a_n, x_n = pm.reward.shape[-3:-1]
-        point_cap = _DEFAULT_POINT_CAP if point_cap is None else int(point_cap)
+        # The default caps only for short beliefs (Y <= _CAP_MAX_Y): calibrated on the VPR task
+        # (Y = 4); on RockSample(4,4) (Y = 16) they left 2 of 64 lower bounds 2.6-3.1% short
+        # after 12 rounds (docs/performance.md), so there the default stays off.
+        short = y_n <= _CAP_MAX_Y
+        point_cap = (_DEFAULT_POINT_CAP if short else 0) if point_cap is None else int(point_cap)
+        if vector_cap is None:
+            vector_cap = _DEFAULT_VECTOR_CAP if short else 0
         capacity = tuple(default_capacity(config, y_n, a_n, x_n, int(steps), point_cap)
                          if capacity is None else capacity)
         compaction = not _fits(capacity, config, a_n, x_n, int(steps), point_cap)
@@ -513,7 +519,7 @@ def solve_batch(models: Sequence, config: Optional[SolverConfig] = None, key=Non
         if point_cap and point_cap < 2 * config.trials:
             raise ValueError(f"solve_batch: point_cap {point_cap} must be 0 (no cap) or at least "
                              f"2 * trials = {2 * config.trials}")
-        vector_cap = _DEFAULT_VECTOR_CAP if vector_cap is None else int(vector_cap)
+        vector_cap = int(vector_cap)
         if vector_cap and vector_cap < 2 * config.trials:
             raise ValueError(f"solve_batch: vector_cap {vector_cap} must be 0 (no cap) or at least "
                              f"2 * trials = {2 * config.trials}")
@@ -549,6 +555,7 @@ def solve_batch(models: Sequence, config: Optional[SolverConfig] = None, key=Non
 # of the uncapped run's (docs/performance.md).
 _DEFAULT_POINT_CAP = 32
 _DEFAULT_VECTOR_CAP = 64
+_CAP_MAX_Y = 8
 
 # Compiled in-graph loops by (argument shapes, config, capacity, sharding): a second call on a
 # same-shape batch compiles nothing.
