@@ -1753,7 +1753,8 @@ def _ensure_room(pm: Prepared, st: SolverState, config: SolverConfig, per_round:
     """Prune and/or grow the buffers so that a round has room (recompiles only on growth).
 
     prune: cap the points per owner now even if there is room (keeps the per-backup cost
-    down); vectors are pruned only when their buffer is full or an insertion overflowed.
+    down), and with config.prune_vectors prune the vectors too; otherwise vectors are pruned
+    only when their buffer is full or an insertion overflowed.
     Per-owner index tables are as long as the total buffers, so only the totals ever grow."""
     n_cap, m_cap = st.lower_values.shape[0], st.upper_beliefs.shape[0]
     ln, pn = int(st.num_lower), int(st.num_upper)
@@ -1770,9 +1771,10 @@ def _ensure_room(pm: Prepared, st: SolverState, config: SolverConfig, per_round:
     if (need_p or prune) and config.owner_points:
         pts = _newest_points(pts, config.owner_point_cap(corner.shape[1]), starts, corner)
     if need_l or overflow or (prune and config.prune_vectors):
-        # Vectors are pruned only when their buffer is full: the greedy policy needs vectors at
-        # beliefs that are no witness (pruning every 1.5x growth made TagAvoid.pomdp's policy
-        # simulate to -15 against a lower bound of -6; without it, -5.9 against -5.8).
+        # Vectors are pruned when their buffer is full and, with prune_vectors, at every growth
+        # trigger. The kept set is closed under children, so the greedy policy still earns its
+        # bound (pruning every 1.5x growth without the closure made TagAvoid.pomdp's policy
+        # simulate to -15 against a lower bound of -6).
         vec = _prune_vectors(vec, pts, starts, np.asarray(pm.initial_y))
     while len(vec[2]) + per_round > config.fill_ratio * n_cap:
         n_cap *= 2
