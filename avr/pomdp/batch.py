@@ -43,7 +43,7 @@ from avr.pomdp.model import AlphaVectors, MOMDP, POMDP, ModelError, as_momdp
 from avr.pomdp.solver import (SolverConfig, SolverState, _Reduction, _Trials, _doubled_limit,
                               _trial_step, _blocks_pay, _resolve,
                               _root_values, _signature, _start_probs, _start_values,
-                              _to_flat_vectors, _pack_upper,
+                              _to_flat_vectors, _pack_upper, _newest_keep,
                               blocks_to_momdp, bounds_at_start, compact, export, init,
                               observed_blocks, step, trial_depth)
 
@@ -163,32 +163,6 @@ def _batched_bounds(pm: Prepared, axes: Prepared):
     return blind, q.max(1)
 
 
-def _point_keep(st: SolverState, per_owner: int) -> Array:
-    """In-graph, one variant: the newest `per_owner` upper-bound points of each owner, plus at
-    every start node the point that sets the sawtooth there (so the bound at b0 never rises:
-    the rule of solver._newest_points). Any subset of points is a valid upper bound. Cost
-    O(X U + R U Y) (the owner index tables give each point's age within its owner; no U x U
-    matrix as in solver._newest_keep). -> [U] bool."""
-    u_cap = st.upper_beliefs.shape[0]
-    used = jnp.arange(u_cap) < st.num_upper
-    if st.upper_index.shape[0] == 1:          # X = 1: the flat buffer is the owner's list
-        keep = used & (jnp.arange(u_cap) >= st.num_upper - per_owner)
-    else:   # slot s of owner x holds its s-th point (insertion and packing keep the order)
-        cnt = st.upper_count[:, None]                                          # [X, 1]
-        slot = jnp.arange(st.upper_index.shape[1])[None, :]                    # [1, U]
-        ok = (slot < cnt) & (slot >= cnt - per_owner)                          # [X, U]
-        keep = jnp.zeros(u_cap, bool).at[jnp.where(ok, st.upper_index, u_cap)].set(
-            True, mode="drop")
-    ratio = jnp.min(st.start_beliefs[:, None, :] * st.upper_inverse[None]
-                    + st.upper_infinite[None], -1)                             # [R, U]
-    own = st.upper_owner
-    term = jnp.where(used[None] & (own[None] == st.start_x[:, None]) & jnp.isfinite(ratio),
-                     ratio * (st.upper_values - st.upper_corner)[None], jnp.inf)
-    i = jnp.argmin(term, axis=1)
-    hit = jnp.take_along_axis(term, i[:, None], 1)[:, 0] < 0
-    return keep.at[jnp.where(hit, i, u_cap)].set(True, mode="drop")
-
-
 def _active_keep(st: SolverState, window: int, point_window: int) -> Array:
     """In-graph, one variant (X > 1): which of each owner's scanned lower-bound vectors (the
     first `window` slots of its index list) are best, among that owner's scanned vectors, at
@@ -246,7 +220,7 @@ def cap_points(st: SolverState, per_owner: int) -> SolverState:
     setting the bound at the start nodes), repacked in order. Traceable."""
     x_n = st.corner.shape[0]
     upper = _pack_upper(st.upper_beliefs, st.upper_values, st.upper_owner,
-                        _point_keep(st, per_owner), st.upper_beliefs.shape[0], x_n, st.corner)
+                        _newest_keep(st, per_owner), st.upper_beliefs.shape[0], x_n, st.corner)
     return st.replace(**upper)
 
 

@@ -1075,17 +1075,24 @@ def _witness_keep(st: SolverState, extra_beliefs=None, extra_owner=None) -> Arra
 
 
 def _newest_keep(st: SolverState, per_owner: int) -> Array:
-    """In-graph: the newest `per_owner` points of each owner, plus at every start node the point
-    that sets the sawtooth there (so that the bound at b0 never rises). -> [U] bool."""
+    """In-graph, one variant: the newest `per_owner` upper-bound points of each owner, plus at
+    every start node the point that sets the sawtooth there (so the bound at b0 never rises:
+    the rule of `_newest_points` on the host). Any subset of points is a valid upper bound. Cost
+    O(X U + R U Y): the owner index tables give each point's age within its owner (no U x U
+    matrix). Shared by `compact` and `solve_batch`'s point cap. -> [U] bool."""
     u_cap = st.upper_beliefs.shape[0]
     used = jnp.arange(u_cap) < st.num_upper
-    own = st.upper_owner
-    # rank from the newest within the owner: later rows of the same owner
-    later = jnp.cumsum((own[None, :] == own[:, None]) & used[None, :] &
-                       (jnp.arange(u_cap)[None, :] > jnp.arange(u_cap)[:, None]), axis=1)[:, -1]
-    keep = used & (later < per_owner)
+    if st.upper_index.shape[0] == 1:          # X = 1: the flat buffer is the owner's list
+        keep = used & (jnp.arange(u_cap) >= st.num_upper - per_owner)
+    else:   # slot s of owner x holds its s-th point (insertion and packing keep the order)
+        cnt = st.upper_count[:, None]                                          # [X, 1]
+        slot = jnp.arange(st.upper_index.shape[1])[None, :]                    # [1, U]
+        ok = (slot < cnt) & (slot >= cnt - per_owner)                          # [X, U]
+        keep = jnp.zeros(u_cap, bool).at[jnp.where(ok, st.upper_index, u_cap)].set(
+            True, mode="drop")
     ratio = jnp.min(st.start_beliefs[:, None, :] * st.upper_inverse[None]
                     + st.upper_infinite[None], -1)                             # [R, U]
+    own = st.upper_owner
     term = jnp.where(used[None] & (own[None] == st.start_x[:, None]) & jnp.isfinite(ratio),
                      ratio * (st.upper_values - st.upper_corner)[None], jnp.inf)
     i = jnp.argmin(term, axis=1)
