@@ -169,11 +169,18 @@ def _solve(model, config: SolverConfig, key, timeout, precision, progress,
         round_times.append(time.perf_counter() - t_round)
         round_growth = 2.0 if int(info.depth) >= limit and limit < config.depth else 1.0
 
+    t_export = time.perf_counter()
+    # The compaction of the exported set is optional (any superset of the vectors has the same
+    # values): it stops at the time limit less a margin for the flat expansion, so that time_s
+    # stays within timeout + 10 % (14,500 vectors over Y = 2,048 took ~25 s on a GPU host).
+    alphas = export(pm, st, config, until=max(deadline + 0.05 * timeout, t_export + 0.5))
+    t_flat = time.perf_counter()
+    alphas = to_flat_vectors(alphas, red, np.asarray(pm.reward), float(np.asarray(pm.discount)))
     if os.environ.get("AVR_SOLVER_DEBUG"):
         print(f"solver: compile {[round(t, 2) for t in compile_times]} s, rounds "
-              f"{[round(t, 2) for t in round_times]} s", file=sys.stderr)
-    alphas = export(pm, st, config)
-    alphas = to_flat_vectors(alphas, red, np.asarray(pm.reward), float(np.asarray(pm.discount)))
+              f"{[round(t, 2) for t in round_times]} s, export {t_flat - t_export:.2f} s, "
+              f"flat {time.perf_counter() - t_flat:.2f} s, stored {int(st.num_lower)} vectors, "
+              f"exported {alphas.num_vectors}", file=sys.stderr)
     if red.root is not None:
         lower = float(alphas.values[-1] @ np.asarray(red.flat.initial_belief, np.float64))
     return SolveResult(alphas=alphas, lower=lower, upper=upper,

@@ -5,6 +5,9 @@ bound; the vector sets kept are closed under children, so that the greedy policy
 exported vectors earns at least their value (docs/solver.md, compact policies)."""
 from __future__ import annotations
 
+import time
+from typing import Optional
+
 import numpy as np
 
 from avr.pomdp.bounds import Prepared
@@ -13,34 +16,46 @@ from avr.pomdp.solver.config import SolverConfig
 from avr.pomdp.solver.state import SolverState, host_contents
 
 
-def export(prepared: Prepared, state: SolverState, config: SolverConfig = SolverConfig()) -> AlphaVectors:
+def export(prepared: Prepared, state: SolverState, config: SolverConfig = SolverConfig(),
+           until: Optional[float] = None) -> AlphaVectors:
     """The lower-bound vectors as AlphaVectors over y with their owner x and action (host side).
     With config.compact_export only those best at some stored witness belief are kept (the
     creation beliefs of all stored vectors, the upper-bound points, the start nodes and each
-    owner's initial belief): the value at those beliefs is unchanged."""
-    lv, _, la, lo, _ = export_vectors(prepared, state, config)
+    owner's initial belief): the value at those beliefs is unchanged.
+
+    until: a time.perf_counter() deadline for the compaction (the anytime driver's time limit):
+    owners not reached by then keep all their vectors (any superset is as valid and has the same
+    values; only the policy file is larger)."""
+    lv, _, la, lo, _ = export_vectors(prepared, state, config, until)
     return AlphaVectors(values=lv.astype(np.float32), action=la.astype(np.int32),
                         x=lo.astype(np.int32))
 
 
-def export_vectors(prepared: Prepared, state: SolverState, config: SolverConfig):
+def export_vectors(prepared: Prepared, state: SolverState, config: SolverConfig,
+                   until: Optional[float] = None):
     """The host contents (values, beliefs, action, owner, children) that `export` writes."""
     vec, pts = host_contents(state)
     if config.compact_export:
         starts = (np.asarray(state.start_x), np.asarray(state.start_beliefs))
-        vec = prune_vectors(vec, pts, starts, np.asarray(prepared.initial_y))
-        vec = _drop_dominated(vec)
+        vec = prune_vectors(vec, pts, starts, np.asarray(prepared.initial_y), until)
+        vec = _drop_dominated(vec, until=until)
     return vec
 
 
-def _drop_dominated(vec, most: int = 4096):
+def _time_up(until: Optional[float]) -> bool:
+    return until is not None and time.perf_counter() >= until
+
+
+def _drop_dominated(vec, most: int = 4096, until: Optional[float] = None):
     """Per owner, drop vectors pointwise dominated by another (ties keep the first). A child
     that is dropped is replaced by the vector dominating it (its value is no lower anywhere), so
-    a set closed under children stays closed."""
+    a set closed under children stays closed. Owners not reached by `until` keep all."""
     lv, lb, la, lo, lc = vec
     n = len(la)
     to = np.arange(n)
     for x in np.unique(lo):
+        if _time_up(until):
+            break
         ids = np.nonzero(lo == x)[0]
         if len(ids) < 2 or len(ids) > most:
             continue
@@ -82,20 +97,24 @@ def _keep_closed(vec, keep: np.ndarray):
     return tuple(a[keep] for a in vec[:4]) + (kids,)
 
 
-def prune_vectors(vec, pts, starts, initial_y: np.ndarray):
+def prune_vectors(vec, pts, starts, initial_y: np.ndarray, until: Optional[float] = None):
     """Keep, per owner, the vectors that are best at some witness belief: the beliefs the vectors
     were created at, the owner's upper-bound points, the trial start nodes it owns
     (starts = (x [R], belief [R, Y])) and its initial belief initial_y[x] (for RockSample the
     rock prior at every robot cell: where trials pass before any check). Any subset of valid
     lower-bound vectors is still a valid lower bound; each owner keeps at least one vector.
     The kept set is then closed under children, so that the greedy policy of the vectors earns
-    at least their value (docs/solver.md, compact policies)."""
+    at least their value (docs/solver.md, compact policies). Owners not reached by the
+    time.perf_counter() deadline `until` keep all their vectors."""
     lv, lb, la, lo, lc = vec
     pb, _, po = pts
     sx, sb = starts
     keep = np.zeros(len(la), bool)
     for x in np.unique(lo):
         ids = np.nonzero(lo == x)[0]
+        if _time_up(until):
+            keep[ids] = True
+            continue
         wit = np.concatenate([lb[ids], pb[po == x], sb[sx == x], initial_y[x][None]], 0)
         best = np.argmax(wit @ lv[ids].T, axis=1)
         keep[ids[np.unique(best)]] = True

@@ -201,9 +201,10 @@ def to_flat_vectors(alphas: AlphaVectors, red: Reduction, reward, discount: floa
         # mixed belief can lie far below every corner's value.)
         floor = float(np.min(reward)) / (1.0 - discount)
         full = np.full((len(la), s_n), floor, np.float32)
-        for i in range(len(la)):
-            states = np.nonzero(block == lo[i])[0]
-            full[i, states] = lv[i, index[states]]
+        for x in np.unique(lo):         # one block at a time (not one vector: 18,000 of them)
+            rows = np.nonzero(lo == x)[0]
+            states = np.nonzero(block == x)[0]
+            full[np.ix_(rows, states)] = lv[np.ix_(rows, index[states])]
         alphas = AlphaVectors(values=full, action=la.astype(np.int32),
                               x=np.zeros(len(la), np.int32))
     if red.root is not None:
