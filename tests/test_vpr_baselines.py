@@ -145,3 +145,50 @@ def test_step_capped_momdp_layers():
             assert (nx[6:, x] == m.num_x - 1).all()                           # answers end it
     with pytest.raises(ValueError, match="horizon"):
         build_momdp(grid, obs, Costs(), 0.95, horizon=-1)
+
+
+def _reach_brute(k: int, r: int) -> bool:
+    """Some k moves a1..a6 travel exactly r units of L/8 (enumeration of all 6^k sequences)."""
+    import itertools
+    return any(sum(abs(m) for m in seq) == r for seq in itertools.product(MOVES, repeat=k))
+
+
+def test_travel_reach_table_against_enumeration():
+    from avr.vpr.evaluate import travel_reach
+    reach = travel_reach(4)
+    for k in range(5):
+        for r in range(reach.shape[1]):
+            assert reach[k, r] == _reach_brute(k, r), (k, r)
+
+
+def test_random_matched_meets_images_and_travel():
+    """Targets (images, travel) that some move sequence meets: images always exact; travel exact
+    wherever no sequence of that travel can reach a route end from any hypothesis (then every
+    move is allowed at every step and the reachability rule cannot dead-end); without a travel
+    target (images only) the travel differs from it on most of those tests."""
+    from avr.vpr.evaluate import travel_reach
+    grid, planner, domain = _setup()
+    rng = np.random.default_rng(8)
+    reach = travel_reach(MAX_STEPS)
+    n = 240
+    k = rng.integers(1, 4, n)                                     # moves
+    r = np.array([rng.choice(np.nonzero(reach[kk])[0]) for kk in k])   # reachable travel (L/8)
+    routes = rng.integers(0, NUM_C, n).astype(np.int32)
+    starts = rng.uniform(0, LENGTH - 1, n).astype(np.float32)
+    hyp = np.clip(starts[:, None] + rng.uniform(-2, 2, (n, 2)), 0, LENGTH - 1).astype(np.float32)
+    targets = (k + 1).astype(np.int32)
+    travel = (r * LENGTH / 8).astype(np.float32)
+    keys = jax.random.split(jax.random.PRNGKey(9), n)
+    run = lambda tt: jax.tree.map(np.asarray, run_tests(
+        planner, domain, routes, starts, hyp, keys, targets, tt, method="random_matched",
+        route_length=LENGTH, cells=grid.cells, max_steps=MAX_STEPS))[0]
+    res, res_img = run(travel), run(None)
+    np.testing.assert_array_equal(res["n_obs"], targets)
+    np.testing.assert_array_equal(res_img["n_obs"], targets)
+    free = ((hyp.min(1) - travel) >= 0) & ((hyp.max(1) + travel) <= LENGTH - 1)
+    assert free.sum() >= 30, free.sum()
+    np.testing.assert_allclose(res["travel"][free], travel[free], atol=1e-4)
+    # on every test the travel is one that the images taken can reach
+    got = np.round(res["travel"] / (LENGTH / 8)).astype(int)
+    assert all(reach[kk, g] for kk, g in zip(k, got))
+    assert np.mean(np.abs(res_img["travel"][free] - travel[free]) > 1e-4) > 0.5

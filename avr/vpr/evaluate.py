@@ -10,8 +10,13 @@ position p is the test-domain frame floor(p) of route c.
                   the robot outside [0, L - 1] ends the episode (the paper's -inf) with the answer
                   from the images so far (counted in `illegal_end`; no image, no travel).
 * random_legal:   uniform among the actions a1..a7 allowed (see below) until a7.
-* random_matched: uniform among the allowed moves a1..a6 until the episode holds `target` images
-                  (proposed's count on the same test), then a7.
+* random_matched: matched to proposed's images AND travel on the same test: until the episode
+                  holds `target` images (proposed's count), a uniform pick among the allowed moves
+                  a1..a6 after which proposed's travel (`target_travel`, frames) can still be
+                  met exactly with the images left (`travel_reach`: sums of |step| in L/8
+                  units), then a7. Where no allowed move keeps the travel reachable (the route's
+                  ends), uniform among the allowed moves (images still matched). A negative
+                  target_travel matches images only.
 * proposed: H planners (avr.vpr.mht), one per hypothesised start, vote; each hypothesis keeps its
             own belief over c, updated with the shared real observation through the MOMDP's
             observation model at its own viewpoint (avr.pomdp.belief.momdp_belief_update).
@@ -36,7 +41,8 @@ from flax import struct
 from avr.pomdp.belief import momdp_belief_update
 from avr.pomdp.model import AlphaVectors
 from avr.vpr import mht
-from avr.vpr.task import TERMINATE, state_x
+from avr.vpr.mht import STEP_EIGHTHS
+from avr.vpr.task import NUM_MOVES, TERMINATE, state_x
 
 Array = jax.Array
 
@@ -77,10 +83,25 @@ def _normalise(v):
 METHODS = ("single", "random", "random_legal", "random_matched", "proposed")
 
 
+def travel_reach(max_moves: int) -> np.ndarray:
+    """[K + 1, R + 1] bool: reach[k, r] = some k moves a1..a6 travel exactly r units of L/8
+    (R = k * the longest step). reach[0, 0] only."""
+    mags = np.unique(np.abs(STEP_EIGHTHS[:NUM_MOVES]))
+    r_n = max_moves * int(mags.max())
+    reach = np.zeros((max_moves + 1, r_n + 1), bool)
+    reach[0, 0] = True
+    for k in range(1, max_moves + 1):
+        for m in mags:
+            reach[k, m:] |= reach[k - 1, :r_n + 1 - m]
+    return reach
+
+
 def episode(planner: Planner, domain: EpisodeDomain, route: Array, start: Array, hyp_start: Array,
-            key: Array, target: Array, *, method: str, route_length: int, cells: int, max_steps: int):
-    """One test. route [], start [] (frame), hyp_start [H] (frames), target [] (images, used by
-    random_matched) -> (result dict, trace dict).
+            key: Array, target: Array, target_travel: Array = -1.0, *, method: str,
+            route_length: int, cells: int, max_steps: int):
+    """One test. route [], start [] (frame), hyp_start [H] (frames), target [] (images) and
+    target_travel [] (frames; < 0: not matched), both used by random_matched -> (result dict,
+    trace dict).
 
     result: correct (PDV-product answer, the paper's), correct_belief (argmax of the belief
     averaged over hypotheses), answer, n_obs, travel, clamped, illegal_end.
@@ -95,9 +116,13 @@ def episode(planner: Planner, domain: EpisodeDomain, route: Array, start: Array,
     belief0 = _normalise(planner.image_obs[g0, :, o0])                                   # [H, C]
     init = dict(offset=jnp.float32(0.0), done=jnp.bool_(method == "single"),
                 n_obs=jnp.int32(1), travel=jnp.float32(0.0), clamped=jnp.int32(0),
-                illegal_end=jnp.bool_(False), log_score=domain.log_pdv[route, frame0], belief=belief0)
+                illegal_end=jnp.bool_(False), log_score=domain.log_pdv[route, frame0], belief=belief0,
+                eighths=jnp.int32(0))
     points = cells + 1
     steps_f = jnp.asarray(mht.STEP_EIGHTHS, jnp.float32) * (route_length / 8.0)          # [7]
+    mags = jnp.abs(jnp.asarray(STEP_EIGHTHS, jnp.int32))                                 # [7]
+    reach = jnp.asarray(travel_reach(max_steps))                                         # [K+1, R+1]
+    goal_eighths = jnp.round(target_travel / (route_length / 8.0)).astype(jnp.int32)     # []
 
     def step(carry, inp):
         t, k = inp
@@ -110,6 +135,11 @@ def episode(planner: Planner, domain: EpisodeDomain, route: Array, start: Array,
         elif method == "random_matched":
             moves = legal.at[TERMINATE].set(False)
             moves = moves & (carry["n_obs"] < target)
+            left = goal_eighths - carry["eighths"] - mags                                # [7]
+            k_left = jnp.clip(target - carry["n_obs"] - 1, 0, reach.shape[0] - 1)
+            exact = moves & (left >= 0) & reach[k_left, jnp.clip(left, 0, reach.shape[1] - 1)]
+            exact = exact & (left < reach.shape[1])
+            moves = jnp.where((target_travel >= 0) & exact.any(), exact, moves)
             action = jnp.where(moves.any(),
                                jax.random.choice(k, mht.NUM_PAPER_ACTIONS,
                                                  p=moves / jnp.maximum(moves.sum(), 1)),
@@ -143,6 +173,7 @@ def episode(planner: Planner, domain: EpisodeDomain, route: Array, start: Array,
                    illegal_end=carry["illegal_end"] | illegal,
                    n_obs=carry["n_obs"] + move.astype(jnp.int32),
                    travel=carry["travel"] + jnp.where(move, jnp.abs(delta), 0.0),
+                   eighths=carry["eighths"] + jnp.where(move, mags[action], 0),
                    clamped=carry["clamped"] + (move & ~inside).astype(jnp.int32),
                    log_score=carry["log_score"] + jnp.where(move, domain.log_pdv[route, frame], 0.0),
                    belief=jnp.where(move, post, carry["belief"]))
@@ -163,14 +194,19 @@ def episode(planner: Planner, domain: EpisodeDomain, route: Array, start: Array,
 
 @partial(jax.jit, static_argnames=("method", "route_length", "cells", "max_steps"))
 def run_tests(planner: Planner, domain: EpisodeDomain, routes, starts, hyp_starts, keys,
-              targets=None, *, method: str, route_length: int, cells: int, max_steps: int):
+              targets=None, target_travel=None, *, method: str, route_length: int, cells: int,
+              max_steps: int):
     """Vmapped over tests E: routes [E], starts [E], hyp_starts [E, H], keys [E, 2], targets [E]
-    (random_matched's image counts; zeros if None)."""
+    (random_matched's image counts; zeros if None), target_travel [E] (its travel in frames;
+    None: images only)."""
     if targets is None:
         targets = jnp.zeros(routes.shape, jnp.int32)
+    if target_travel is None:
+        target_travel = jnp.full(routes.shape, -1.0, jnp.float32)
     fn = partial(episode, method=method, route_length=route_length, cells=cells, max_steps=max_steps)
-    return jax.vmap(fn, in_axes=(None, None, 0, 0, 0, 0, 0))(planner, domain, routes, starts,
-                                                              hyp_starts, keys, targets)
+    return jax.vmap(fn, in_axes=(None, None, 0, 0, 0, 0, 0, 0))(
+        planner, domain, routes, starts, hyp_starts, keys, targets,
+        jnp.asarray(target_travel, jnp.float32))
 
 
 @partial(jax.jit, static_argnames=("route_length", "cells", "max_steps"))
@@ -179,9 +215,9 @@ def run_sweep(planners: Planner, domain: EpisodeDomain, routes, starts, hyp_star
     """Proposed method for M stacked planners (sweep points): hyp_starts [M, E, H], keys [M, E, 2]."""
     fn = partial(episode, method="proposed", route_length=route_length, cells=cells,
                  max_steps=max_steps)
-    per_test = jax.vmap(fn, in_axes=(None, None, 0, 0, 0, 0, None))
-    return jax.vmap(per_test, in_axes=(0, None, None, None, 0, 0, None))(
-        planners, domain, routes, starts, hyp_starts, keys, jnp.int32(0))[0]
+    per_test = jax.vmap(fn, in_axes=(None, None, 0, 0, 0, 0, None, None))
+    return jax.vmap(per_test, in_axes=(0, None, None, None, 0, 0, None, None))(
+        planners, domain, routes, starts, hyp_starts, keys, jnp.int32(0), jnp.float32(-1.0))[0]
 
 
 def test_set(route_length: int, num_classes: int, num_starts: int, spacing: int):

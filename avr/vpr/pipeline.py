@@ -247,8 +247,10 @@ def evaluate(config: VPRConfig, arrays: VPRArrays, planner, key: Array,
         hyps.append(hyp)
         keys = jax.random.split(k_e, len(starts))
         for m in order:
-            targets = res["proposed"][-1]["n_obs"] if m == "random_matched" else None
-            r, t = run_tests(planner, domain, routes, starts, hyp, keys, targets, method=m,
+            matched = m == "random_matched"
+            targets = res["proposed"][-1]["n_obs"] if matched else None
+            travel = res["proposed"][-1]["travel"] if matched else None
+            r, t = run_tests(planner, domain, routes, starts, hyp, keys, targets, travel, method=m,
                              route_length=sc.route_length, cells=8 * config.task.refine,
                              max_steps=ev.max_steps)
             res[m].append(jax.tree.map(np.asarray, r))
