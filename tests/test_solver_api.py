@@ -307,24 +307,26 @@ def corridor_value(n=100, discount=0.999, iters=40000):
     return float(v[0, 0])
 
 
-LONG_TOL = 0.015
+LONG_TOL = 1e-4
 
 
-@pytest.mark.slow
 def test_long_horizon_lower_bound_reaches_exact_value():
     """Discount 0.999: with the trial depth taken from the discount (SARSOP's gap criterion
-    stops each trial), the lower bound reaches V*(b0) of the belief-MDP value iteration; with
-    trials capped at depth 64 it cannot reach the doors in a trial."""
+    stops each trial), the lower bound reaches V*(b0) of the belief-MDP value iteration, and so
+    does the upper bound (the gap closes below the precision)."""
     model = corridor()
     exact = corridor_value()
     assert 6.0 < exact < 8.0
     assert S.trial_depth(S.SolverConfig(), 0.999) > 1000
     res = S.solve(model, timeout=60, precision=0.05)
-    # LONG_TOL: the lower bound stops 1.06% short (7.911 of 7.996: a plan that opens ~9 steps
-    # late; later rounds find no improvement; see docs/solver.md). Depth 64 stays at -10.09.
+    # Until 25 Dec the lower bound stopped 1.06% short (7.911 of 7.996) and the upper 1.2% above:
+    # the blind and FIB bounds of the absorbing state after the doors had not converged in their
+    # iteration budget (-0.094 and +0.096 instead of 0, one step away from every final reward).
+    # Rows that an action keeps in place are now solved exactly (tests/test_bounds_absorbing.py).
     tol = LONG_TOL * abs(exact)
     assert res.lower <= exact + 1e-3 and res.upper >= exact - 1e-3
     assert res.lower >= exact - tol, (res.lower, exact)
+    assert res.upper - res.lower <= 0.05
 
 
 class _VirtualClock:

@@ -624,12 +624,49 @@ def _iterate(step, init, scale, max_iters, discount, every: int = 8):
     return q, delta <= tol
 
 
+def absorbing_rows(pm: Prepared) -> Array:
+    """[A, X, Y] bool: action a keeps (x, y) where it is with probability 1, read from the
+    structure (every slot with mass leads back to (x, y)), not from a float sum. Corridor ends,
+    terminal states, Tiger's listen, RockSample's checks and moves into a wall."""
+    a_n, x_n, y_n = pm.reward.shape
+    xs = jnp.arange(x_n)[None, :, None, None]
+    ys = jnp.arange(y_n)[None, None, :, None]
+    same = (pm.next_x == xs) & (pm.next_y == ys)                              # [A, X, Y, K]
+    return jnp.all(same | (pm.next_prob <= 0), axis=-1) & jnp.any(same & (pm.next_prob > 0), -1)
+
+
 def _blind_step(pm: Prepared):
-    return lambda q: pm.reward + pm.discount * _expect_next(pm, q)
+    """alpha[a] <- R_a + discount T_a alpha[a], with the rows that a keeps in place set to their
+    exact value R / (1 - discount) (the iteration alone needs ~log(eps) / log(discount) steps
+    there: 14,000 at 0.999, where it stopped 0.09 short at a terminal state)."""
+    stay = absorbing_rows(pm)
+    exact = pm.reward / (1.0 - pm.discount)
+    return lambda q: jnp.where(stay, exact, pm.reward + pm.discount * _expect_next(pm, q))
+
+
+def _absorbing_upper(pm: Prepared, step):
+    """An upper-bound step (QMDP or FIB) with the rows that an action keeps in place solved.
+
+    At a state s, let M be the largest plain-step Q over the actions that leave s (each >= Q*,
+    as the step is monotone from a valid bound) and r the largest reward of those that keep s.
+    V(s) = max(M, r + discount V(s)) has the fixed point max(M, r / (1 - discount)), which is
+    >= V*(s) = max(M*, r / (1 - discount)); the actions that keep s get R + discount V(s).
+    (A plain step lowers those rows by a factor of discount per step only: at 0.999 the upper
+    bound at a terminal state stayed 0.09 above 0 after the iteration budget.) The minimum with
+    the plain step keeps every entry a valid upper bound."""
+    stay = absorbing_rows(pm)
+    r_stay = max_over_actions(jnp.where(stay, pm.reward, -jnp.inf))          # [X, Y]
+
+    def solved(q):
+        plain = step(q)
+        leave = max_over_actions(jnp.where(stay, -jnp.inf, plain))           # [X, Y]
+        v = jnp.maximum(leave, r_stay / (1.0 - pm.discount))
+        return jnp.where(stay, jnp.minimum(plain, pm.reward + pm.discount * v[None]), plain)
+    return solved
 
 
 def _qmdp_step(pm: Prepared):
-    return lambda q: pm.reward + pm.discount * _expect_next(pm, max_over_actions(q))
+    return _absorbing_upper(pm, lambda q: pm.reward + pm.discount * _expect_next(pm, max_over_actions(q)))
 
 
 def _fib_step(pm: Prepared):
@@ -649,7 +686,7 @@ def _fib_step(pm: Prepared):
                                      jnp.full(pm.prob_live.shape[:3] + pm.prob_live.shape[-1:],
                                               -jnp.inf))
             return pm.reward + pm.discount * jnp.sum(best, axis=-1)
-        return step_live
+        return _absorbing_upper(pm, step_live)
 
     onehot = jax.nn.one_hot(pm.group, pm.num_groups, dtype=pm.prob_obs.dtype)  # [A,X,Y,K,G]
 
@@ -663,7 +700,7 @@ def _fib_step(pm: Prepared):
                                                                     pm.prob_obs.shape[-1]), -jnp.inf))
         # Groups/observations that never occur have all-zero weights, hence best 0: harmless.
         return pm.reward + pm.discount * jnp.sum(best, axis=(-2, -1))
-    return step
+    return _absorbing_upper(pm, step)
 
 
 _STEPS = {"blind": _blind_step, "qmdp": _qmdp_step, "fib": _fib_step}
