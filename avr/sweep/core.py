@@ -311,7 +311,9 @@ class ChunkRunner:
 
 def chunk_metrics(exp: ExperimentDef, runner: ChunkRunner, plan: Plan, chunk: Chunk,
                   names: Tuple[str, ...]) -> np.ndarray:
-    """One chunk's metrics [len(chunk.run_ids), len(names)] float32, row j = run_ids[j]."""
+    """One chunk's metrics [len(chunk.run_ids), len(names)] float64, row j = run_ids[j]. A
+    float32 metric converts exactly (its CSV text is what it was); a float64 one (a host-side
+    mean, e.g. a paper's table cell) keeps its digits."""
     prep = runner.prepared
     leaves = [exp.leaves(plan.configs[r], prep) for r in chunk.run_ids]
     stacked = {k: np.array([lv[k] for lv in leaves], np.float64) for k in exp.vmapped}
@@ -321,7 +323,7 @@ def chunk_metrics(exp: ExperimentDef, runner: ChunkRunner, plan: Plan, chunk: Ch
     if missing:
         raise ValueError(f"experiment {plan.experiment!r}: a run returned no metric(s) {missing} "
                          f"(its ExperimentDef lists {list(exp.metrics)}; got {sorted(metrics)})")
-    return np.stack([np.asarray(metrics[k], np.float32).reshape(len(chunk.run_ids))
+    return np.stack([np.asarray(metrics[k], np.float64).reshape(len(chunk.run_ids))
                      for k in names], axis=1)
 
 
@@ -402,13 +404,15 @@ def _rounds_over_processes(plan: Plan, todo: List[Chunk], compute, num_metrics: 
         group = todo[start:start + procs]
         t0 = time.perf_counter()
         mine = group[me] if me < len(group) else None
-        local = np.zeros((plan.spec.chunk_size, num_metrics), np.float32)
+        local = np.zeros((plan.spec.chunk_size, num_metrics), np.float64)
         if mine is not None:
             local[:len(mine.run_ids)] = compute(mine)
         # Meet first with no deadline to speak of: the CPU (gloo) collective gives its peers
         # only seconds to arrive, and the processes' compile times differ by more.
         _barrier(f"avr-sweep-{plan.plan_hash}-{start}")
-        gathered = np.asarray(multihost_utils.process_allgather(local))   # [P, chunk, K]
+        # Gathered as the float64s' bits (uint32 pairs): JAX without x64 would round them.
+        bits = multihost_utils.process_allgather(local.view(np.uint32))    # [P, chunk, 2K]
+        gathered = np.ascontiguousarray(np.asarray(bits, np.uint32)).view(np.float64)
         dt = time.perf_counter() - t0
         for p, c in enumerate(group):
             yield p, c, gathered[p, :len(c.run_ids)], dt
