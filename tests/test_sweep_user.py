@@ -354,7 +354,7 @@ def test_no_import_cycle_among_sweep_modules():
     assert find_cycle(graph) is None, find_cycle(graph)
     assert "avr.sweep.core" not in graph["avr.sweep.report"]
     assert not graph["avr.sweep.store"] and not graph["avr.sweep.registry"]
-    for exp in ("solver_exp", "vpr_exp", "aor_exp"):
+    for exp in ("solver_exp", "vpr_exp", "aor_exp", "vpr_table1_exp", "aor_table1_exp"):
         assert graph[f"avr.sweep.{exp}"] == {"avr.sweep.registry"}, exp
     # the checker itself finds a planted cycle (main's report <-> core, through a function)
     assert find_cycle({"a.core": {"a.report"}, "a.report": {"a.core"}}) == \

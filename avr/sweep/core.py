@@ -499,5 +499,5 @@ def run_sweep(plan: Plan, out, *, resume: bool = False, progress: bool = True,
         bar.close()
     if writer and report:
         from avr.sweep.report import write_report
-        write_report(plan, out, exp.metrics)
+        write_report(plan, out, exp.metrics, plots=exp.plots)
     return info

@@ -29,12 +29,16 @@ vmapped keys) and returns a prepared object with ONE of:
 `leaves_of(cfg, prepared) -> {key: float}` gives one run's leaf values; by default each vmapped
 key is read from the validated config by its dotted path.
 
+`plots` (optional): the metrics drawn in plots/ (default every one; summary.md lists all), for
+experiments with hundreds of columns (a paper's table).
+
 `shared(group configs) -> value` (optional) is computed once per sweep from every group's config
 and passed to each group's `make(cfg, source, shared=value)`: what the groups hold in common,
 e.g. shapes padded to the largest group so that one compiled program serves them all (the
 solver experiment pads its trial axis to the sweep's most trials).
 
-The built-in experiments (solver, vpr, aor) register themselves the same way when their module
+The built-in experiments (solver, vpr, aor, and the papers' whole evaluations vpr_table1,
+aor_table1: host-level `run_chunk`s, one runner evaluation per run) register themselves the same way when their module
 is imported; `BUILTIN` names those modules so that a spec can name them without `imports:`.
 """
 from __future__ import annotations
@@ -51,7 +55,8 @@ from avr.config import ConfigError
 # Built-in experiment name -> the module whose import registers it (imported on first use, so
 # that naming `solver` does not import paper 2's robot code).
 BUILTIN = {"solver": "avr.sweep.solver_exp", "vpr": "avr.sweep.vpr_exp",
-           "aor": "avr.sweep.aor_exp"}
+           "aor": "avr.sweep.aor_exp", "vpr_table1": "avr.sweep.vpr_table1_exp",
+           "aor_table1": "avr.sweep.aor_table1_exp"}
 
 
 @dataclass(frozen=True)
@@ -65,6 +70,7 @@ class ExperimentDef:
     leaves_of: Optional[Callable[..., Dict[str, float]]] = None   # (cfg, prepared) -> leaves
     doc: str = ""
     shared: Optional[Callable[..., Any]] = None   # (group configs) -> make's `shared` argument
+    plots: Optional[Tuple[str, ...]] = None       # metrics drawn in plots/ (None: every one)
 
     def prepare(self, cfg, source: str, shared_value=None):
         """make(cfg, source), with `shared=` when the experiment has a `shared` hook."""
@@ -126,9 +132,12 @@ def check(defn: ExperimentDef) -> ExperimentDef:
     if not callable(defn.make) or any(f is not None and not callable(f)
                                       for f in (defn.leaves_of, defn.shared)):
         raise ValueError(f"{where}: 'make' (and 'leaves_of', 'shared' if given) must be callable")
+    plots = None if defn.plots is None else tuple(defn.plots)
+    if plots is not None and not set(plots) <= set(metrics):
+        raise ValueError(f"{where}: 'plots' names no metric: {sorted(set(plots) - set(metrics))}")
     return ExperimentDef(name=defn.name, schema=defn.schema, vmapped=vmapped, metrics=metrics,
                          make=defn.make, leaves_of=defn.leaves_of, doc=defn.doc,
-                         shared=defn.shared)
+                         shared=defn.shared, plots=plots)
 
 
 def register(defn: ExperimentDef, *, replace: bool = False) -> ExperimentDef:

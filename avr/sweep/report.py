@@ -1,4 +1,5 @@
-"""A finished sweep's outputs: results.csv (one row per run), summary.md, plots/<metric>.png.
+"""A finished sweep's outputs: results.csv (one row per run), summary.md, plots/<metric>.png
+(every metric, or those the experiment's `plots` names).
 
 The summary and plots show, for each metric and each axis, the mean over all other axes and
 seeds with its standard error, so every axis gets a marginal curve.
@@ -7,7 +8,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Dict, List, Sequence
+from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
@@ -38,7 +39,9 @@ def marginals(rows: List[dict], axis: str, metric: str):
     return out
 
 
-def write_report(plan, out, metrics: Sequence[str]) -> None:
+def write_report(plan, out, metrics: Sequence[str], plots: Optional[Sequence[str]] = None) -> None:
+    """results.csv, summary.md (every metric) and plots/<metric>.png (`plots`, default every
+    metric)."""
     out = Path(out)
     rows = load_results(plan, out)
     write_results(out, rows)
@@ -61,7 +64,7 @@ def write_report(plan, out, metrics: Sequence[str]) -> None:
             md += [f"| {v} | {m:.6g} | {s:.3g} | {n} |" for v, m, s, n in marginals(rows, axis, metric)]
             md.append("")
     (out / "summary.md").write_text("\n".join(md) + "\n")
-    _plots(rows, axes, metrics, out / "plots")
+    _plots(rows, axes, metrics if plots is None else plots, out / "plots")
     (out / "plan.json").write_text(json.dumps(dict(
         plan_hash=plan.plan_hash, axes={k: list(v) for k, v in plan.axis_values.items()},
         seeds=list(plan.spec.seed_list()), groups=len(plan.groups)), indent=1))
