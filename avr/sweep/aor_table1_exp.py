@@ -31,7 +31,8 @@ from typing import Dict, NamedTuple
 
 import numpy as np
 
-from avr.aor.pipeline import METHODS
+from avr.aor import pipeline
+from avr.aor.pipeline import METHODS, method_row, pool
 from avr.config import AORConfig, ConfigError
 from avr.sweep.registry import ExperimentDef, register
 
@@ -54,7 +55,6 @@ def rows_of(result) -> Dict[str, Dict[str, dict]]:
     """The runner's table rows of a pipeline.Evaluation: {target class: {method: method_row}}
     and "all": {method: method_row pooled over the targets} (experiments.aor.write_outputs'
     `objects` and `all_targets`)."""
-    from avr.aor.pipeline import method_row, pool
     targets = [res for k, res in result.runs.items() if k[2] == 0]
     methods = list(result.main)
     per_object: Dict[str, Dict[str, list]] = {}
@@ -82,7 +82,6 @@ def metrics_of(rows: Dict[str, Dict[str, dict]], lam: dict) -> Dict[str, float]:
 def table(cfg: AORConfig) -> Dict[str, float]:
     """One whole evaluation of `cfg` (the runner's key) -> its metrics."""
     import jax
-    from avr.aor import pipeline
     result = pipeline.evaluate(cfg, jax.random.key(cfg.seed))
     return metrics_of(rows_of(result), result.lam)
 
@@ -90,7 +89,6 @@ def table(cfg: AORConfig) -> Dict[str, float]:
 def check(cfg: AORConfig, source: str) -> AORConfig:
     """pipeline.check_config (class names) and the table's own limits; ConfigError naming the
     key otherwise."""
-    from avr.aor import pipeline
     try:
         cfg = pipeline.check_config(cfg)
     except ConfigError as err:

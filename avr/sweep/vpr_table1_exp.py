@@ -34,6 +34,8 @@ import numpy as np
 
 from avr.config import ConfigError, VPRConfig
 from avr.sweep.registry import ExperimentDef, register
+from avr.vpr import pipeline as P
+from avr.vpr.evaluate import summarise
 from avr.vpr.pipeline import METHODS
 
 WORKSPACES = ("WS1", "WS2", "WS3")        # the paper's workspaces: config workspaces 0, 1, 2
@@ -61,8 +63,6 @@ def table(cfg: VPRConfig) -> Dict[str, Dict[str, dict]]:
     """The runner's main table: {WSk or "pooled": {method: avr.vpr.evaluate.summarise(...)}},
     each WSk also with "solver": pipeline.solve_record of its training-0 solve; by the runner's
     stages and keys (experiments.vpr.main, up to the ablations)."""
-    from avr.vpr import pipeline as P
-    from avr.vpr.evaluate import summarise
     wss, trainings = list(cfg.workspaces), range(cfg.classifier.trainings)
     units = [(ws, t) for ws in wss for t in trainings]
     arrays = {(ws, t): P.prepare(cfg, P.perception(cfg, ws, training=t).pdv) for ws, t in units}
