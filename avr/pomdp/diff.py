@@ -176,17 +176,19 @@ def _greedy(alphas: AlphaVectors, beta: Array, num_x: int):
     return value, action
 
 
-def tree_value(model, alphas: AlphaVectors, *, depth: int, leaf: str = "alpha") -> Array:
+def tree_value(model, alphas: AlphaVectors, *, depth: int, leaf="alpha") -> Array:
     """Value at b0 of the greedy policy of `alphas`, exact over a belief tree of `depth` levels.
 
     V(b0) = sum_x0 p(x0) V_depth(x0, initial_y[x0]) with V_d as in the module docstring;
     leaf "alpha": V_0 = the policy's own value max_n alpha_n . b (so depth 0 is the alpha-vector
-    value at b0); "zero": V_0 = 0 (the depth-step discounted return). -> [] in the model's dtype.
+    value at b0); "zero": V_0 = 0 (the depth-step discounted return); an AlphaVectors: V_0 = max_n
+    over ITS vectors owned by the leaf's x (e.g. the exact value of a final action, held
+    constant: it moves only through b). -> [] in the model's dtype.
     Cost: Z^depth nodes of S floats (Z = X O joint observations). The actions are held fixed
     (piecewise constant); the value is differentiable in every float leaf of `model`.
     """
-    if leaf not in ("alpha", "zero"):
-        raise ValueError(f"tree_value: leaf must be 'alpha' or 'zero', got {leaf!r}")
+    if not isinstance(leaf, AlphaVectors) and leaf not in ("alpha", "zero"):
+        raise ValueError(f"tree_value: leaf must be 'alpha', 'zero' or AlphaVectors, got {leaf!r}")
     dm = dense_model(model)
     beta = dm.roots                                                                 # [X, S]
     total = jnp.zeros((), dm.reward.dtype)
@@ -196,7 +198,9 @@ def tree_value(model, alphas: AlphaVectors, *, depth: int, leaf: str = "alpha") 
         total = total + weight * jnp.einsum("ls,ls->", beta, dm.reward[action])
         beta = _children(dm, beta, action).reshape(-1, beta.shape[-1])             # [L Z, S]
         weight = weight * dm.discount
-    if leaf == "alpha":
+    if isinstance(leaf, AlphaVectors):
+        total = total + weight * _greedy(leaf, beta, dm.num_x)[0].sum()
+    elif leaf == "alpha":
         total = total + weight * _greedy(alphas, beta, dm.num_x)[0].sum()
     return total
 
