@@ -2,16 +2,19 @@
 sensitivity of paper 1's task to its costs (C_b, C_l), and tuning (C_b, C_l) by gradient
 against a grid: the raw numbers of docs/differentiable.md.
 
-    python experiments/diff_tuning.py [fd] [rollout] [route] [tune] [score] > docs/bench/diff_fd.txt
+    python -m experiments.diff_tuning [fd] [rollout] [route] [score] > docs/bench/diff_fd.txt
+    python -m experiments.diff_tuning tune > docs/bench/diff_tuning_vpr.txt
 
 fd: float64 on CPU; for each case and parameter group the gradient along a seeded random
 direction u, the central difference (f(p + eps u) - f(p - eps u)) / (2 eps) along it, and their
 relative error. rollout: the issue's silent rollout case against the exact tree. route: d value /
-d (C_b, C_l). tune: the smoothed-planner objective of `make_objective`, by Adam and by a grid.
+d (C_b, C_l). tune: the smoothed-planner objective of `make_objective`, by multi-start Adam (and
+the earlier single start) and by a grid, timed in the same run (experiments.tuning).
 score: the score-function estimator's mean and spread against the exact gradient.
 """
 from __future__ import annotations
 
+import json
 import time
 
 import jax
@@ -24,6 +27,8 @@ from avr.pomdp.simulate import episode_returns
 from avr.problems import rocksample, route_classification, tiger
 from avr.vpr.task import Costs, Grid, build_momdp
 from avr.problems.routes import route_image_model
+from avr.provenance import provenance
+from experiments import tuning
 
 FIELDS = ("reward", "observation_logits", "transition_logits", "discount")
 FD_EPS = 1e-6
@@ -201,11 +206,18 @@ def fd_cases():
 
 TEMPERATURE = 2.0       # softmax temperature of the smoothed planner, in reward units
 TUNE_ROUNDS = 6         # point-based backup rounds
-TUNE_STEPS = 40         # gradient-ascent steps
-TUNE_RATE = 0.5         # Adam step size (cost units)
 GRID_B = np.linspace(0.0, 20.0, 21)      # C_b grid, spacing 1
 GRID_L = np.linspace(0.0, 40.0, 21)      # C_l grid, spacing 2
+SPACING = np.array([GRID_B[1] - GRID_B[0], GRID_L[1] - GRID_L[0]])
 TRUE_COSTS = Costs()                     # the costs the objective charges: C_b 5, C_l 15
+# The earlier single run (kept for comparison): Adam from the paper's costs, 40 steps, rate 0.5.
+SINGLE_STEPS, SINGLE_RATE = 40, 0.5
+# Multi-start rule: the paper's costs and the centres of the grid box's four quadrants; from each
+# 20 Adam steps, the step size decaying geometrically from 2 to 0.1 grid spacings per coordinate.
+# (A first try of this rule with 0.5 -> 0.05 cost units reached 24.092 only: too slow to cross
+# the box from the far starts; docs/differentiable.md.)
+TUNE_STEPS = 20
+TUNE_RATE, TUNE_FINAL_RATE = 2.0 * SPACING, 0.1 * SPACING
 
 
 def make_objective(image, grid, beliefs_depth=2, max_points=30):
@@ -262,62 +274,47 @@ def make_objective(image, grid, beliefs_depth=2, max_points=30):
 
 
 def tune():
-    """Gradient ascent on J from the paper's costs vs the grid GRID_B x GRID_L of J."""
+    """Multi-start Adam on J (and the earlier single start) against the grid GRID_B x GRID_L of
+    J, all timed in this run (experiments.tuning)."""
+    print(f"# provenance: {json.dumps(provenance(command='python -m experiments.diff_tuning tune'))}")
     with jax.enable_x64(True):
         grid = Grid(route_length=225, refine=1)
         image = route_image_model(2, grid.num_points, 3, seed=0, sharpness=3.0)
         objective, num_b = make_objective(image, grid)
-        f = jax.jit(objective)
-        vg = jax.jit(jax.value_and_grad(objective))
-        c = jnp.array([TRUE_COSTS.image_cost, TRUE_COSTS.move_cost], jnp.float64)
-        t0 = time.perf_counter()
-        jax.block_until_ready(vg(c))
-        t_compile_grad = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        m, v = jnp.zeros(2), jnp.zeros(2)
-        best_c, best_j = c, -np.inf
-        trace = []
-        for i in range(1, TUNE_STEPS + 1):            # Adam (beta 0.9, 0.999), ascent
-            j, g = vg(c)
-            trace.append((float(c[0]), float(c[1]), float(j)))
-            if float(j) > best_j:
-                best_c, best_j = c, float(j)
-            m = 0.9 * m + 0.1 * g
-            v = 0.999 * v + 0.001 * g * g
-            c = jnp.maximum(c + TUNE_RATE * (m / (1 - 0.9 ** i)) /
-                            (jnp.sqrt(v / (1 - 0.999 ** i)) + 1e-8), 0.0)
-        j = float(f(c))
-        if j > best_j:
-            best_c, best_j = c, j
-        t_grad = time.perf_counter() - t0
-        cb, cl = np.meshgrid(GRID_B, GRID_L, indexing="ij")
-        points = jnp.asarray(np.stack([cb.ravel(), cl.ravel()], 1))
-        sweep = jax.jit(lambda pts: jax.lax.map(objective, pts, batch_size=len(GRID_L)))
-        t0 = time.perf_counter()
-        jax.block_until_ready(sweep(points))                    # compile + one run
-        t_first_grid = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        values = np.asarray(sweep(points))
-        t_grid = time.perf_counter() - t0
-        k = int(np.argmax(values))
+        paper = np.array([TRUE_COSTS.image_cost, TRUE_COSTS.move_cost])
+        starts = np.concatenate([paper[None], tuning.quadrant_centres(
+            (GRID_B[0], GRID_B[-1]), (GRID_L[0], GRID_L[-1]))])
+        single = tuning.multistart_adam(objective, paper[None], steps=SINGLE_STEPS,
+                                        rate=SINGLE_RATE, final_rate=SINGLE_RATE, lower=0.0)
+        multi = tuning.multistart_adam(objective, starts, steps=TUNE_STEPS, rate=TUNE_RATE,
+                                       final_rate=TUNE_FINAL_RATE, lower=0.0)
+        sweep = tuning.grid_search(objective, GRID_B, GRID_L)
         print(f"# tuning: objective J(C_b, C_l) = expected discounted return under the true costs "
               f"(C_b {TRUE_COSTS.image_cost}, C_l {TRUE_COSTS.move_cost}, C_r = C_f = 100) of the "
               f"smoothed point-based plan (T = {TEMPERATURE}, {TUNE_ROUNDS} rounds, B = {num_b}) "
               f"made with (C_b, C_l); route task, 2 routes, 9 viewpoints, 3 image classes "
               f"(synthetic images)", flush=True)
-        for step_i, (a, b, jv) in enumerate(trace):
-            print(f"adam step {step_i:2d}: C_b {a:8.4f} C_l {b:8.4f} J {jv:+.6f}")
-        print(f"J at the paper's costs (5, 15): {float(f(jnp.array([5.0, 15.0]))):+.6f}")
-        print(f"gradient: best C_b {float(best_c[0]):.4f} C_l {float(best_c[1]):.4f} "
-              f"J {best_j:+.6f} in {TUNE_STEPS} steps, {t_grad:.2f} s "
-              f"(+ {t_compile_grad:.2f} s compile)")
-        print(f"grid {len(GRID_B)}x{len(GRID_L)} (spacing {GRID_B[1] - GRID_B[0]:g}, "
-              f"{GRID_L[1] - GRID_L[0]:g}): best C_b {float(points[k, 0]):.4f} "
-              f"C_l {float(points[k, 1]):.4f} J {values[k]:+.6f}, {t_grid:.2f} s "
-              f"(first call, compile + run: {t_first_grid:.2f} s)")
+        print(f"J at the paper's costs (5, 15): {float(jax.jit(objective)(jnp.asarray(paper))):+.6f}")
+        for name, res, pts in (("single", single, paper[None]), ("multi", multi, starts)):
+            for k in range(len(pts)):
+                row = " ".join(f"({p[0]:.3f},{p[1]:.3f}) {p[2]:+.4f}" for p in res.trace[:, k])
+                print(f"adam {name} start {k} {pts[k].tolist()}: {row}")
+        print(f"gradient, single start (5, 15), {SINGLE_STEPS} steps, rate {SINGLE_RATE}: best "
+              f"C_b {single.best_point[0]:.4f} C_l {single.best_point[1]:.4f} J "
+              f"{single.best_value:+.6f}, {single.seconds:.2f} s (+ {single.compile_seconds:.2f} s "
+              f"compile); criterion {json.dumps(tuning.criterion(single, sweep, SPACING))}")
+        print(f"gradient, {len(starts)} starts (the paper's costs, then the centres of the grid "
+              f"box's quadrants) x {TUNE_STEPS} steps, step size {TUNE_RATE.tolist()} -> "
+              f"{TUNE_FINAL_RATE.tolist()} (geometric): best C_b {multi.best_point[0]:.4f} C_l "
+              f"{multi.best_point[1]:.4f} J {multi.best_value:+.6f}, {multi.seconds:.2f} s "
+              f"(+ {multi.compile_seconds:.2f} s compile); criterion "
+              f"{json.dumps(tuning.criterion(multi, sweep, SPACING))}")
+        print(f"grid {len(GRID_B)}x{len(GRID_L)} (spacing {SPACING[0]:g}, {SPACING[1]:g}): best "
+              f"C_b {sweep.best_point[0]:.4f} C_l {sweep.best_point[1]:.4f} J "
+              f"{sweep.best_value:+.6f}, {sweep.seconds:.2f} s (+ {sweep.compile_seconds:.2f} s "
+              f"compile)")
         for i, b in enumerate(GRID_B):
-            print("grid C_b %5.1f: " % b + " ".join(f"{x:+.3f}" for x in
-                                                    values.reshape(len(GRID_B), -1)[i]))
+            print("grid C_b %5.1f: " % b + " ".join(f"{x:+.3f}" for x in sweep.values[i]))
 
 
 def score_function():
@@ -355,4 +352,4 @@ def main(parts):
 
 if __name__ == "__main__":
     import sys
-    main(sys.argv[1:] or ["fd", "rollout", "route", "tune", "score"])
+    main(sys.argv[1:] or ["fd", "rollout", "route", "score"])
