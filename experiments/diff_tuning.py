@@ -277,6 +277,7 @@ def tune():
     """Multi-start Adam on J (and the earlier single start) against the grid GRID_B x GRID_L of
     J, all timed in this run (experiments.tuning)."""
     print(f"# provenance: {json.dumps(provenance(command='python -m experiments.diff_tuning tune'))}")
+    jax.config.update("jax_enable_compilation_cache", False)     # cold compiles, as reported
     with jax.enable_x64(True):
         grid = Grid(route_length=225, refine=1)
         image = route_image_model(2, grid.num_points, 3, seed=0, sharpness=3.0)
