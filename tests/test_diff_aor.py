@@ -141,24 +141,34 @@ def test_lambda_gradient_is_the_plans_discounted_j_terms(setup):
     np.testing.assert_allclose(grad, fd, rtol=REL_TOL)
 
 
+def value_of_mass(s):
+    """value(m) = plan_value at LAM0 with J_M, J_E by MJX at hand mass m."""
+    def fn(mass):
+        j_m, j_e = AD.view_terms(ingraph.with_payload_mass(s["am"], mass), jnp.asarray(QS))
+        return AD.plan_value(s["pieces"], s["template"], s["policy"], j_m, j_e,
+                             jnp.asarray(LAM0), depth=DEPTH)
+    return fn
+
+
+def mass_fd(s):
+    """Central difference of value(m) in m, by the fixture's compiled MJX terms."""
+    with jax.enable_x64(True):
+        at = jax.jit(lambda j_m, j_e: AD.plan_value(s["pieces"], s["template"], s["policy"], j_m,
+                                                    j_e, jnp.asarray(LAM0), depth=DEPTH))
+        hi, lo = (float(at(*s["terms"](s["am"], jnp.float64(HAND_MASS + d))))
+                  for d in (FD_EPS_MASS, -FD_EPS_MASS))
+    return (hi - lo) / (2 * FD_EPS_MASS)
+
+
 def test_payload_mass_gradient_through_mjx(setup):
-    """d value / d (hand mass) through MJX's gravity term: jax.grad against the central
+    """d value / d (hand mass) through MJX's gravity term (forward mode: on CPU its compile is
+    about half reverse mode's; reverse mode is the slow test below) against the central
     difference, and against C MuJoCo's d J_E / d m chained with the plan's visits (NumPy)."""
     import mujoco
     s = setup
     with jax.enable_x64(True):
-        lam = jnp.asarray(LAM0)
-
-        def from_terms(j_m, j_e):
-            return AD.plan_value(s["pieces"], s["template"], s["policy"], j_m, j_e, lam,
-                                 depth=DEPTH)
-        value_of_mass = lambda m: from_terms(*AD.view_terms(
-            ingraph.with_payload_mass(s["am"], m), jnp.asarray(QS)))
-        grad = float(jax.jit(jax.grad(value_of_mass))(jnp.float64(HAND_MASS)))
-        at = jax.jit(from_terms)
-        hi, lo = (float(at(*s["terms"](s["am"], jnp.float64(HAND_MASS + d))))
-                  for d in (FD_EPS_MASS, -FD_EPS_MASS))
-    fd = (hi - lo) / (2 * FD_EPS_MASS)
+        grad = float(jax.jit(jax.jacfwd(value_of_mass(s)))(jnp.float64(HAND_MASS)))
+    fd = mass_fd(s)
     assert abs(fd) > 1e-3                                    # the mass does move the value
     assert grad == pytest.approx(fd, rel=REL_TOL)
 
@@ -185,6 +195,17 @@ def test_payload_mass_gradient_through_mjx(setup):
                                         n_m, n_e, DEPTH)
     dn_e = dj_e / j_e.mean() - j_e * dj_e.mean() / j_e.mean() ** 2
     assert grad == pytest.approx(-LAM0[1] * visits @ dn_e, rel=MUJOCO_RTOL * 10)
+
+
+@pytest.mark.slow
+def test_payload_mass_reverse_mode_gradient_through_mjx(setup):
+    """jax.grad (reverse mode through MJX's rne) of value(m) against the central difference."""
+    s = setup
+    with jax.enable_x64(True):
+        grad = float(jax.jit(jax.grad(value_of_mass(s)))(jnp.float64(HAND_MASS)))
+    fd = mass_fd(s)
+    assert abs(fd) > 1e-3
+    assert grad == pytest.approx(fd, rel=REL_TOL)
 
 
 def np_smoothed(pieces, cost, energy, temperature, horizon, penalty):
