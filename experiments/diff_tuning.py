@@ -276,7 +276,8 @@ def make_objective(image, grid, beliefs_depth=2, max_points=30):
 def tune():
     """Multi-start Adam on J (and the earlier single start) against the grid GRID_B x GRID_L of
     J, all timed in this run (experiments.tuning)."""
-    print(f"# provenance: {json.dumps(provenance(command='python -m experiments.diff_tuning tune'))}")
+    meta = provenance(command="python -m experiments.diff_tuning tune")
+    print(f"# provenance: {json.dumps(meta)}")
     jax.config.update("jax_enable_compilation_cache", False)     # cold compiles, as reported
     with jax.enable_x64(True):
         grid = Grid(route_length=225, refine=1)
@@ -295,7 +296,8 @@ def tune():
               f"smoothed point-based plan (T = {TEMPERATURE}, {TUNE_ROUNDS} rounds, B = {num_b}) "
               f"made with (C_b, C_l); route task, 2 routes, 9 viewpoints, 3 image classes "
               f"(synthetic images)", flush=True)
-        print(f"J at the paper's costs (5, 15): {float(jax.jit(objective)(jnp.asarray(paper))):+.6f}")
+        j_paper = float(jax.jit(objective)(jnp.asarray(paper)))
+        print(f"J at the paper's costs (5, 15): {j_paper:+.6f}")
         for name, res, pts in (("single", single, paper[None]), ("multi", multi, starts)):
             for k in range(len(pts)):
                 row = " ".join(f"({p[0]:.3f},{p[1]:.3f}) {p[2]:+.4f}" for p in res.trace[:, k])

@@ -168,7 +168,8 @@ def main(parts):
     # Cold compiles: avr.robot.load_panda turns on JAX's persistent cache, which would make the
     # reported compile times cache hits of an earlier run.
     jax.config.update("jax_enable_compilation_cache", False)
-    print(f"# provenance: {json.dumps(provenance(command='python -m experiments.diff_tuning_aor ' + ' '.join(parts)))}")
+    command = "python -m experiments.diff_tuning_aor " + " ".join(parts)
+    print(f"# provenance: {json.dumps(provenance(command=command))}")
     print(f"# jax {jax.__version__}, {jax.devices()[0].platform}, float64", flush=True)
     with jax.enable_x64(True):
         inst = instance()

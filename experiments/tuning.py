@@ -46,8 +46,8 @@ def step_sizes(rate, final_rate, steps: int) -> np.ndarray:
 def multistart_adam(objective, starts, *, steps: int, rate, final_rate,
                     lower=None, upper=None, vmap_starts: bool = False) -> AdamResult:
     """Adam ascent (beta 0.9, 0.999) from each of K starts [K, 2], the step size (per coordinate:
-    scalars or [2]) decaying geometrically from rate to final_rate, each point projected on [lower, upper]; the best value
-    seen (including after the last step). One compiled program runs all T steps (lax.scan) of all
+    scalars or [2]) decaying geometrically from rate to final_rate, each point projected on
+    [lower, upper]; the best value seen (including after the last step). One compiled program runs all T steps (lax.scan) of all
     starts: one after another (lax.map; on this 2-core CPU a vmapped batch of 5 costs more than 5
     single runs) or together (vmap_starts)."""
     starts = jnp.asarray(starts)

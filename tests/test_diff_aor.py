@@ -63,19 +63,20 @@ def np_greedy(policy, x, belief):
 
 def np_enumerate_plan(pieces, policy, cost, n_m, n_e, depth):
     """NumPy walk of the fixed plan's belief tree: greedy on `policy` for `depth` steps, then the
-    Bayes decision. -> (value, E[sum_t gamma^t n_m(v_t)], E[sum_t gamma^t n_e(v_t)], visits [V])
-    with n the normalised J terms of the scanned viewpoints v_t and visits the expected
-    discounted number of scans at each viewpoint."""
+    Bayes decision. -> dict value, m = E[sum_t gamma^t n_m(v_t)], e = E[sum_t gamma^t n_e(v_t)],
+    visits [V] (expected discounted number of scans at each viewpoint), undecided (probability
+    of reaching `depth` steps undecided), n the normalised J terms of the scanned viewpoints."""
     obs, move, dec = (np.asarray(a, np.float64) for a in (pieces.obs_prob, pieces.move_cost,
                                                           pieces.decision))
     gamma = float(pieces.discount)
     num_v, num_h, num_o = obs.shape
-    acc = dict(value=0.0, m=0.0, e=0.0, visits=np.zeros(num_v))
+    acc = dict(value=0.0, m=0.0, e=0.0, visits=np.zeros(num_v), undecided=0.0)
 
     def visit(x, belief, prob, t):
         w = prob * gamma ** t
         if t == depth:
             acc["value"] += w * np.max(-dec @ belief)
+            acc["undecided"] += prob
             return
         a = np_greedy(policy, x, belief)
         if a >= num_v:                                       # decide: absorbed, reward 0 after
@@ -92,7 +93,7 @@ def np_enumerate_plan(pieces, policy, cost, n_m, n_e, depth):
 
     for x0, p0 in enumerate(np.asarray(pieces.initial_x)):
         visit(x0, np.full(num_h, 1.0 / num_h), float(p0), 0)
-    return acc["value"], acc["m"], acc["e"], acc["visits"]
+    return acc
 
 
 def test_task_reward_is_the_numpy_builders():
@@ -129,15 +130,18 @@ def test_lambda_gradient_is_the_plans_discounted_j_terms(setup):
                                                      lam, depth=DEPTH))
         grad = np.asarray(jax.jit(jax.grad(value_fn))(jnp.asarray(LAM0)))
         value = float(value_fn(jnp.asarray(LAM0)))
-        fd = [float(value_fn(jnp.asarray(LAM0 + FD_EPS * e)) - value_fn(jnp.asarray(LAM0 - FD_EPS * e)))
-              / (2 * FD_EPS) for e in np.eye(2)]
+        shifted = lambda sign, e: value_fn(jnp.asarray(LAM0 + sign * FD_EPS * e))
+        fd = [float(shifted(1, e) - shifted(-1, e)) / (2 * FD_EPS) for e in np.eye(2)]
     n_m, n_e = s["j_m"] / s["j_m"].mean(), s["j_e"] / s["j_e"].mean()
     cost = LAM0[0] * n_m + LAM0[1] * n_e
-    want_value, sum_m, sum_e, _ = np_enumerate_plan(s["pieces"], s["policy"], cost, n_m, n_e,
-                                                    DEPTH)
-    assert value == pytest.approx(want_value, rel=ORACLE_TOL)
-    assert sum_m > 0.5 and sum_e > 0.5                       # the plan scans: non-vacuous
-    np.testing.assert_allclose(grad, [-sum_m, -sum_e], rtol=ORACLE_TOL)
+    walk = np_enumerate_plan(s["pieces"], s["policy"], cost, n_m, n_e, DEPTH)
+    assert value == pytest.approx(walk["value"], rel=ORACLE_TOL)
+    assert walk["m"] > 0.5 and walk["e"] > 0.5               # the plan scans: non-vacuous
+    np.testing.assert_allclose(grad, [-walk["m"], -walk["e"]], rtol=ORACLE_TOL)
+    with jax.enable_x64(True):
+        undecided = float(AD.undecided_mass(s["pieces"], s["template"], s["policy"], depth=DEPTH))
+    assert undecided == pytest.approx(walk["undecided"], rel=ORACLE_TOL)
+    assert 0 < undecided < 0.1                               # the leaf's decision is used
     np.testing.assert_allclose(grad, fd, rtol=REL_TOL)
 
 
@@ -191,8 +195,8 @@ def test_payload_mass_gradient_through_mjx(setup):
     np.testing.assert_allclose(s["j_e"], j_e, rtol=MUJOCO_RTOL)
     # V depends on m only through n_e(v) = J_E(v) / mean J_E, each scan at v charged lambda2 n_e
     n_m, n_e = s["j_m"] / s["j_m"].mean(), j_e / j_e.mean()
-    _, _, _, visits = np_enumerate_plan(s["pieces"], s["policy"], LAM0[0] * n_m + LAM0[1] * n_e,
-                                        n_m, n_e, DEPTH)
+    visits = np_enumerate_plan(s["pieces"], s["policy"], LAM0[0] * n_m + LAM0[1] * n_e, n_m,
+                               n_e, DEPTH)["visits"]
     dn_e = dj_e / j_e.mean() - j_e * dj_e.mean() / j_e.mean() ** 2
     assert grad == pytest.approx(-LAM0[1] * visits @ dn_e, rel=MUJOCO_RTOL * 10)
 

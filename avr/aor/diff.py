@@ -50,7 +50,7 @@ class TaskPieces:
     obs_prob: Array     # [V, H, O]  Pr(o | v, h)
     move_cost: Array    # [V, V]     cost of moving from x to v' (without the view terms)
     decision: Array     # [G, H]     J_H (eq. 2)
-    loss: Array         # [G, H]     the objective's decision loss (e.g. J_H, or 1 for a wrong class)
+    loss: Array         # [G, H]     the objective's decision loss (J_H, or 1 for a wrong class)
     wrong: Array        # [G, H]     1 where guess g names another class than h (misclassified)
     initial_x: Array    # [V]        start viewpoint distribution
     discount: Array     # []
@@ -119,8 +119,8 @@ def with_dtype(am: ingraph.ArmModel, dtype=jnp.float64) -> ingraph.ArmModel:
     """am with every floating leaf (MJX model and data, joint limits) cast to dtype: MJX runs in
     float64 under jax.enable_x64, which the finite-difference checks need."""
     def cast(v):
-        return (jnp.asarray(v, dtype) if hasattr(v, "dtype") and jnp.issubdtype(v.dtype, jnp.floating)
-                else v)
+        floating = hasattr(v, "dtype") and jnp.issubdtype(v.dtype, jnp.floating)
+        return jnp.asarray(v, dtype) if floating else v
     return jax.tree.map(cast, am)
 
 
@@ -188,12 +188,9 @@ _backup = jax.jit(D.backup_lower_bound, static_argnames=("rounds",))
 def undecided_mass(pieces: TaskPieces, template, policy, *, depth: int) -> Array:
     """Probability that the fixed policy has not decided after `depth` steps (0: `plan_value` is
     the policy's infinite-horizon value). -> []"""
-    dm = D.dense_model(task_model(pieces, template, jnp.zeros(pieces.move_cost.shape[0],
-                                                              pieces.move_cost.dtype)))
-    beta = dm.roots
-    for _ in range(int(depth)):
-        _, action = D._greedy(policy, beta, dm.num_x)
-        beta = D._children(dm, beta, action).reshape(-1, beta.shape[-1])
+    model = task_model(pieces, template, jnp.zeros(pieces.move_cost.shape[0],
+                                                   pieces.move_cost.dtype))
+    beta = D.leaf_beliefs(model, policy, depth=depth)                               # [L, S]
     num_h = pieces.obs_prob.shape[1]
     return beta[:, :-num_h].sum()          # mass outside x = "decided" (the last X block)
 

@@ -205,6 +205,17 @@ def tree_value(model, alphas: AlphaVectors, *, depth: int, leaf="alpha") -> Arra
     return total
 
 
+def leaf_beliefs(model, alphas: AlphaVectors, *, depth: int) -> Array:
+    """The unnormalised beliefs beta(s) = p(history, s) at the leaves of `tree_value`'s tree (the
+    greedy actions of `alphas` for `depth` steps; x-major, S = X Y). -> [X Z^depth, S]"""
+    dm = dense_model(model)
+    beta = dm.roots
+    for _ in range(int(depth)):
+        _, action = _greedy(alphas, jax.lax.stop_gradient(beta), dm.num_x)
+        beta = _children(dm, beta, action).reshape(-1, beta.shape[-1])
+    return beta
+
+
 # ----------------------------------------------------------------------------------------------
 # Policy graphs: exact (linear solve) and envelope values.
 
