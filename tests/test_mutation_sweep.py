@@ -355,3 +355,77 @@ def test_rounds_over_processes_split_the_chunks_and_meet_at_a_barrier(monkeypatc
                         ("avr-sweep-h-2", core.BARRIER_TIMEOUT_MS)]
     monkeypatch.setattr(distributed.global_state, "client", None)
     core._barrier("alone")                              # one process: no service, no wait
+
+
+# ---------------------------------------------------------------------------------------------
+# experiment: solver (avr/sweep/solver_exp.py), its host side: no solve, no compile.
+
+def _solver_cfg(**data):
+    from avr.config import SolverExperiment, validate
+    return validate(data, SolverExperiment)
+
+
+def test_solver_experiment_reads_its_problem_file(benchmarks_dir):
+    """`problem:` Tiger.pomdp gives the generator's Tiger (same arrays, discount 0.95, the
+    default leaf discount); a missing file is a ConfigError naming it."""
+    from avr.problems.classic import tiger
+    from avr.sweep import solver_exp
+    cfg = _solver_cfg(problem=str(benchmarks_dir / "Tiger.pomdp"))
+    prep = solver_exp.make(cfg, "spec.yaml")
+    ref = tiger()
+
+    def dense(m):                                   # [A, S, S'] from the successor slots
+        t = np.zeros((m.num_actions, m.num_states, m.num_states))
+        a, s, _ = np.indices(np.asarray(m.next_state).shape)
+        np.add.at(t, (a, s, np.asarray(m.next_state)), np.asarray(m.next_prob))
+        return t
+    np.testing.assert_allclose(dense(prep.base), dense(ref), atol=1e-6)
+    for f in ("observation", "reward", "initial_belief"):
+        np.testing.assert_allclose(np.asarray(getattr(prep.base, f)), np.asarray(getattr(ref, f)),
+                                   atol=1e-6, err_msg=f)
+    assert prep.discount == pytest.approx(0.95)
+    assert solver_exp.leaves_of(cfg, prep)["model.discount"] == pytest.approx(0.95)
+    with pytest.raises(ConfigError, match=r"spec.yaml: 'problem' = '.*nope.pomdp': no such file"):
+        solver_exp.make(_solver_cfg(problem=str(benchmarks_dir / "nope.pomdp")), "spec.yaml")
+
+
+def test_solver_experiment_transform_against_numpy():
+    """R -> scale R + offset, O -> (1 - e) O + e / |O|, gamma -> the leaf; T untouched."""
+    from avr.problems.classic import tiger
+    from avr.sweep import solver_exp
+    base = tiger()
+    got = solver_exp.transform(base, {"model.reward_scale": 2.0, "model.reward_offset": -3.0,
+                                      "model.discount": 0.8, "model.observation_noise": 0.3})
+    R, O = np.asarray(base.reward, np.float64), np.asarray(base.observation, np.float64)
+    np.testing.assert_allclose(np.asarray(got.reward), 2.0 * R - 3.0, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(got.observation), 0.7 * O + 0.3 / 2, rtol=1e-6)
+    assert float(got.discount) == pytest.approx(0.8)
+    np.testing.assert_array_equal(np.asarray(got.next_prob), np.asarray(base.next_prob))
+
+
+def test_policy_padding_size_is_the_next_power_of_two():
+    from avr.sweep.solver_exp import _pow2
+    for n in range(0, 2100):
+        want = 1
+        while want < n:
+            want *= 2
+        assert _pow2(n) == want, n
+
+
+def test_groups_share_the_most_trials_as_slots(monkeypatch):
+    """shared() of groups with 4 and 8 trials gives 8 trial slots, which a trials-4 group's
+    chunk passes to solve_batch (0, its own, without the hook's value)."""
+    from avr.sweep import solver_exp
+    seen = []
+    monkeypatch.setattr(solver_exp, "solve_and_evaluate_chunk",
+                        lambda models, seeds, solver, evaluation, devices, slots: seen.append(
+                            (len(models), solver.trials, slots)) or {})
+    four, eight = (_solver_cfg(generator=dict(name="tiger"), solver=dict(trials=t))
+                   for t in (4, 8))
+    assert solver_exp.shared([four, eight]) == {"trial_slots": 8}
+    leaves = {k: np.array([v, v]) for k, v in solver_exp.leaves_of(
+        four, solver_exp.make(four)).items()}
+    solver_exp.make(four, shared=solver_exp.shared([four, eight])).run_chunk(
+        leaves, np.array([0, 1]), ["cpu"])
+    solver_exp.make(four).run_chunk(leaves, np.array([0, 1]), ["cpu"])
+    assert seen == [(2, 4, 8), (2, 4, 0)]
