@@ -429,3 +429,48 @@ def test_groups_share_the_most_trials_as_slots(monkeypatch):
         leaves, np.array([0, 1]), ["cpu"])
     solver_exp.make(four).run_chunk(leaves, np.array([0, 1]), ["cpu"])
     assert seen == [(2, 4, 8), (2, 4, 0)]
+
+
+def test_chunk_returns_of_a_policy_past_the_padding_bucket(monkeypatch):
+    """solve_and_evaluate_chunk with solve_batch replaced by a fixed policy, "always open the
+    left door" (one vector; variant 0 carries 1,499 dominated ones, past ALPHA_BUCKET = 1024):
+    the policies pad to one size that holds the largest (2048), the bounds pass through, each
+    episode's reward is -100 or +10 with equal odds, so the mean return is within 4 standard
+    errors of -45 (1 - g^H) / (1 - g), and return_sem is the recorded returns' std / sqrt(E)."""
+    import types
+    import avr.pomdp
+    from avr.pomdp.model import AlphaVectors
+    from avr.problems.classic import tiger
+    from avr.sweep import solver_exp
+
+    def policy(n):                                  # vector 0 opens left; the rest never win
+        values = np.full((n, 2), -1e3, np.float32)
+        values[0] = 0.0
+        action = np.zeros(n, np.int32)
+        action[0] = 1
+        return AlphaVectors(values=values, action=action, x=np.zeros(n, np.int32))
+    fake = types.SimpleNamespace(alphas=[policy(1500), policy(3)], lower=np.array([1.0, 2.0]),
+                                 upper=np.array([3.0, 4.0]))
+    monkeypatch.setattr(avr.pomdp, "solve_batch", lambda *a, **k: fake)
+    recorded = []
+    evaluate = solver_exp._evaluate
+
+    def record(episodes, horizon, stacked, alphas, keys):
+        assert alphas.values.shape[-2] == 2048
+        recorded.append(np.asarray(evaluate(episodes, horizon, stacked, alphas, keys), np.float64))
+        return recorded[-1]
+    monkeypatch.setattr(solver_exp, "_evaluate", record)
+    cfg = _solver_cfg(generator=dict(name="tiger"), eval=dict(episodes=256, horizon=10))
+    models = [tiger(discount=0.9), tiger(discount=0.95)]
+    out = solver_exp.solve_and_evaluate_chunk(models, np.array([5, 6]), cfg.solver, cfg.eval,
+                                              ["cpu"])
+    np.testing.assert_array_equal(out["lower"], [1.0, 2.0])
+    np.testing.assert_array_equal(out["upper"], [3.0, 4.0])
+    ret = recorded[0]                                                  # [M, E]
+    np.testing.assert_allclose(out["return_sem"], ret.std(1) / np.sqrt(256), rtol=1e-12)
+    for i, g in enumerate((0.9, 0.95)):
+        t = np.arange(10)
+        exact = -45.0 * np.sum(g ** t)
+        se = 55.0 * np.sqrt(np.sum(g ** (2 * t))) / np.sqrt(256)       # Var of -100 / +10 is 55^2
+        assert abs(out["return_mean"][i] - exact) < 4 * se, (g, out["return_mean"][i], exact)
+        assert out["return_mean"][i] == pytest.approx(ret[i].mean(), rel=1e-12)
