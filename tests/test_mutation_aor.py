@@ -59,7 +59,7 @@ def _reference(tab, x0, offset, script):
     est = [tab["test_centroid"][w, k] - tab["centroid_offset"][w, g] for w, k in scans
            if tab["test_seen"][w, k]]
     loc = 100 * np.linalg.norm(np.mean(est, 0) - tab["true_position"]) if est else np.nan
-    return g, ori, loc
+    return g, ori, loc, len(est)
 
 
 @pytest.mark.parametrize("seen", ["some", "none"])
@@ -81,15 +81,17 @@ def test_episode_location_and_orientation_errors_against_numpy(seen):
     out = jax.tree.map(np.asarray, evaluate.run_batch_jit(
         scripted_choose, jnp.asarray(script), tables, jax.random.split(jax.random.key(0), runs),
         jnp.asarray(x0), jnp.asarray(offsets, jnp.int32)))
-    ori_seen = 0
+    ori_seen, n_seen = 0, set()
     for r in range(runs):
-        g, ori, loc = _reference(tab, int(x0[r]), offsets[r], list(script))
+        g, ori, loc, n = _reference(tab, int(x0[r]), offsets[r], list(script))
+        n_seen.add(n)
         assert int(out["guess"][r]) == g, r
         np.testing.assert_allclose(out["e_ori_deg"][r], ori, rtol=F32_RTOL, atol=1e-3)
         np.testing.assert_allclose(out["e_loc_cm"][r], loc, rtol=F32_RTOL, atol=1e-4)
         ori_seen += np.isfinite(ori)
     assert 0 < ori_seen < runs                         # both right and wrong guesses occur
     assert (0 in x0) and (np.isnan(out["e_loc_cm"]).all() == (seen == "none"))
+    assert n_seen == ({0} if seen == "none" else {0, 1, 2})   # one seen scan is enough
 
 
 # ---------------------------------------------------------------------------------------------
@@ -211,6 +213,11 @@ def test_run_batch_stacks_lambdas_and_payloads_and_refuses_other_changes(monkeyp
     np.testing.assert_allclose(seen["payload_mass"], [0.73, 0.73])
     R.run_batch(cfgs, keys, arrays, payload_mass=[1.5, 2.5])
     np.testing.assert_allclose(seen["payload_mass"], [1.5, 2.5])
+    prepared = []                                       # no arrays: prepare(configs[0])
+    monkeypatch.setattr(R, "prepare", lambda cfg: prepared.append(cfg) or arrays)
+    R.run_batch(cfgs, keys)
+    assert prepared == [cfgs[0]]
+    np.testing.assert_allclose(seen["payload_mass"], [0.73, 0.73])
     other = AORConfig(eval=dict(runs=cfgs[0].eval.runs + 1))
     with pytest.raises(ValueError, match=r"run_batch: config 1 differs from config 0"):
         R.run_batch([cfgs[0], other], keys, arrays)

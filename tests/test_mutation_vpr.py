@@ -103,3 +103,60 @@ def test_zero_evidence_first_image_gives_the_uniform_belief():
     g = int(np.floor(40.0 * 8 / LENGTH + 0.5))
     want = obs[g, :, int(domain.obs[1, 40])]
     np.testing.assert_allclose(belief0[1], want / want.sum(), rtol=1e-5)
+
+
+# ---------------------------------------------------------------------------------------------
+# avr/vpr/program.py (the in-graph run; configs of tests/test_run_pure.py)
+
+def _vpr_arrays():
+    from avr.vpr import run as R
+    from test_run_pure import LENGTH as L, ROUTES, vpr_config
+    pdv = {r: R.synthetic_pdv(ROUTES, L, 1.5, 1.0, s) for r, s in (("planner", 1), ("test", 2))}
+    cfg = vpr_config(image_cost=5.0, move_cost=15.0)
+    return cfg, R.prepare(cfg, pdv=pdv)
+
+
+def test_static_key_ignores_the_leaves_and_sees_every_other_key():
+    """static_key: equal for configs that differ only in LEAVES (costs, discount), different
+    for a change of anything that sets shapes or programs (eval, mht, solver, task)."""
+    from avr.vpr import program as P
+    from test_run_pure import vpr_config
+    base = vpr_config(image_cost=5.0, move_cost=15.0)
+    same = [vpr_config(image_cost=1.0, move_cost=2.0, reward_correct=3.0, penalty_wrong=4.0),
+            base.model_copy(update=dict(task=base.task.model_copy(update=dict(discount=0.5))))]
+    for c in same:
+        assert P.static_key(c) == P.static_key(base)
+    other = [base.model_copy(update={sec: getattr(base, sec).model_copy(update={k: v})})
+             for sec, k, v in (("eval", "seeds", 3), ("mht", "hypotheses", 2),
+                               ("pure_solver", "steps", 9), ("task", "refine", 2))]
+    keys = {P.static_key(c) for c in other}
+    assert len(keys) == len(other) and P.static_key(base) not in keys
+    assert isinstance(P.static_key(base), str)
+
+
+def test_structure_is_built_once_per_structure_and_discount():
+    """structure(): the same object for a config of other costs (the cost leaves are
+    arguments of its programs, not constants), another for another discount or returns."""
+    from avr.vpr import program as P
+    from test_run_pure import vpr_config
+    cfg, arrays = _vpr_arrays()
+    st = P.structure(cfg, arrays)
+    assert P.structure(vpr_config(image_cost=1.0, move_cost=2.0), arrays) is st
+    assert P.structure(cfg, arrays, discount=0.8) is not st
+    assert P.structure(cfg, arrays, returns=(4, 5)) is not st
+
+
+def test_program_with_returns_maps_m_leaf_sets_to_m_metrics():
+    """The batched program's output (traced by jax.eval_shape, nothing compiled): every metric
+    of METRICS, plus return_mean / return_sem when `returns` is given, one per variant."""
+    from avr.vpr import program as P
+    cfg, arrays = _vpr_arrays()
+    m = 3
+    stacked = {k: jnp.full((m,), v, jnp.float32) for k, v in P.leaves_of(cfg).items()}
+    keys = jax.random.split(jax.random.key(0), m)
+    st = P.structure(cfg, arrays, returns=(4, 5))
+    metrics, alphas = jax.eval_shape(st.batched, arrays, stacked, keys)
+    assert set(metrics) == set(P.METRICS) | {"return_mean", "return_sem"}
+    for k, v in metrics.items():
+        assert v.shape == (m,), k
+    assert alphas.values.shape[0] == m
