@@ -365,7 +365,7 @@ def _solver_cfg(**data):
     return validate(data, SolverExperiment)
 
 
-def test_solver_experiment_reads_its_problem_file(benchmarks_dir):
+def test_solver_experiment_reads_its_problem_file(benchmarks_dir, tmp_path):
     """`problem:` Tiger.pomdp gives the generator's Tiger (same arrays, discount 0.95, the
     default leaf discount); a missing file is a ConfigError naming it."""
     from avr.problems.classic import tiger
@@ -386,7 +386,7 @@ def test_solver_experiment_reads_its_problem_file(benchmarks_dir):
     assert prep.discount == pytest.approx(0.95)
     assert solver_exp.leaves_of(cfg, prep)["model.discount"] == pytest.approx(0.95)
     with pytest.raises(ConfigError, match=r"spec.yaml: 'problem' = '.*nope.pomdp': no such file"):
-        solver_exp.make(_solver_cfg(problem=str(benchmarks_dir / "nope.pomdp")), "spec.yaml")
+        solver_exp.make(_solver_cfg(problem=str(tmp_path / "nope.pomdp")), "spec.yaml")
 
 
 def test_solver_experiment_transform_against_numpy():
