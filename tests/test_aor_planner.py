@@ -147,8 +147,9 @@ TINY_DECISION = np.array([[0.0, 2.0], [2.0, 0.0]])
 TINY_DISCOUNT = 0.99
 # The solve stops once upper - lower <= TINY_PRECISION, or after TINY_ROUNDS rounds (rounds, not
 # seconds, as avr.aor.planning solves the experiment: the test does not depend on the load).
-# With the expensive v1 the batched driver's bounds stall at a gap of 0.0098 (the same after 64
-# and 256 rounds, 23 Dec); TINY_GAP bounds what is accepted.
+# With the expensive v1 the batched driver's bounds stalled at a gap of 0.0098 (the same after 64
+# and 256 rounds, 23 Dec; 0.00014 since the absorbing rows are solved, 25 Dec); TINY_GAP bounds
+# what is accepted.
 TINY_ROUNDS = 64
 TINY_PRECISION = 5e-3
 TINY_GAP = 0.02
@@ -157,8 +158,14 @@ TINY_GAP = 0.02
 EXPECTIMAX_DEPTH = 6
 
 
-def _expectimax(obs, move, view, decision, discount, x, b, depth):
-    """Exact finite-depth optimal (value, action) by enumeration; actions as in avr.aor.task."""
+def _expectimax(obs, move, view, decision, discount, x, b, depth, leaf_upper=False):
+    """Exact finite-depth optimal (value, action) by enumeration; actions as in avr.aor.task.
+
+    The episode must decide by `depth` scans: a lower bound on the optimal value (it rises with
+    depth where more scans pay: the expensive-v1 case gives -0.496, -0.433, -0.413, -0.407 at
+    depths 2, 3, 5, 7). leaf_upper: at the depth limit the hypothesis is revealed for free
+    instead (every reward is <= 0, so no continuation beats deciding with perfect information):
+    an upper bound on the optimal value."""
     nv = obs.shape[0]
     q = [-(move[x, v] + view[v]) for v in range(nv)] if depth > 0 else []
     if depth > 0:
@@ -168,7 +175,9 @@ def _expectimax(obs, move, view, decision, discount, x, b, depth):
                 p = joint.sum()
                 if p > 1e-12:
                     q[v] += discount * p * _expectimax(obs, move, view, decision, discount, v,
-                                                       joint / p, depth - 1)[0]
+                                                       joint / p, depth - 1, leaf_upper)[0]
+    elif leaf_upper:
+        q = [float(b @ np.max(-decision, axis=0))]
     q += list(-(decision @ b))
     a = int(np.argmax(q))
     return q[a], a
@@ -205,8 +214,12 @@ def test_planner_tiny_instance(expensive_v1):
                                 uniform, EXPECTIMAX_DEPTH)
     assert action == (2 if expensive_v1 else 1)           # the hand-derived answer
     assert int(planner.alpha_action(policy, 0, jnp.asarray(uniform))) == action
-    # The solver's bounds bracket the exact optimum.
-    assert result.lower <= value + 1e-3 and result.upper >= value - 1e-3
+    # The solver's bounds bracket the optimum, which lies between the depth-limited expectimax
+    # (decide by the depth: below) and the same with the hypothesis revealed at the depth (above).
+    ceiling, _ = _expectimax(TINY_OBS, TINY_MOVE, view_cost, TINY_DECISION, TINY_DISCOUNT, 0,
+                             uniform, EXPECTIMAX_DEPTH, leaf_upper=True)
+    assert value <= ceiling + 1e-12
+    assert result.lower <= ceiling + 1e-3 and result.upper >= value - 1e-3
     if not expensive_v1:
         # Moved to v1 and saw o = 0 (hypothesis 0): now it stops, deciding hypothesis 0 (action V + 0).
         post = TINY_OBS[1, :, 0] * uniform

@@ -331,9 +331,11 @@ def test_rounds_over_processes_split_the_chunks_and_meet_at_a_barrier(monkeypatc
         start = procs * len(rounds)
         rounds.append(start)
         group = chunks[start:start + procs]
-        out = np.zeros((procs, size, 2), np.float32)
+        # the sweep gathers float64 metrics as their bits (uint32 pairs): the others' likewise
+        out = np.zeros((procs,) + local.shape, local.dtype)
         for p, c in enumerate(group):
-            out[p, :len(c.run_ids)] = value(c)
+            v = value(c).astype(np.float64)
+            out[p, :len(c.run_ids)] = v.view(np.uint32) if local.dtype == np.uint32 else v
         out[me] = local
         return out
 
