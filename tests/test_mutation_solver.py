@@ -1,0 +1,91 @@
+"""Tests that kill the survivors of the sampled mutation run of the solver core at HEAD
+(docs/testing.md, "25 Dec: the solver core at HEAD"; issue 23). Each asserts a property
+against an independent reference: a NumPy enumeration, brute force or a hand-computed case.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from avr.pomdp import solver as S
+from avr.pomdp.bounds import prepare
+from avr.pomdp.model import as_momdp
+from avr.pomdp.solver.backup import _point_chunk
+from test_backup import mixed_momdp, numpy_backup, random_state
+from test_solver import random_pomdp
+
+
+def numpy_sawtooth(ref, xp, t):
+    """The sawtooth of owner xp at the unnormalised t, every stored point (test_backup's rule)."""
+    c = ref["corner"][xp].astype(np.float64)
+    best = 0.0
+    for pb, pv in zip(ref["pb"][ref["pown"] == xp], ref["pv"][ref["pown"] == xp]):
+        sup = pb > 0
+        best = min(best, np.min(t[sup] / pb[sup]) * (pv - pb @ c))
+    return t @ c + best
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_dense_single_owner_backup_matches_numpy_enumeration(seed):
+    """A flat POMDP takes the dense (X = 1) layout and the one-owner kernels (the mixed MOMDP of
+    test_backup.py takes neither): both bounds, the new vector and the bounds at the node,
+    against the enumeration over its X = 1 MOMDP form."""
+    model = random_pomdp(seed, s=4, a=3, o=3)
+    pm = prepare(model)
+    assert pm.dense and pm.succ.shape[0] == 1
+    rng = np.random.default_rng(300 + seed)
+    st, ref = random_state(pm, rng)
+    mo = as_momdp(model)
+    for saw_rows in (64, 2):
+        cfg = S.SolverConfig(saw_rows=saw_rows, tier_saw_rows=saw_rows)
+        for _ in range(2):
+            b = (rng.random(4) + 0.05)
+            b = (b / b.sum()).astype(np.float32)
+            out = S.backup_point(pm, st, np.int32(0), b, True, cfg)
+            q_low, q_up, vec = numpy_backup(mo, ref, 0, b.astype(np.float64))
+            np.testing.assert_allclose(np.asarray(out.q_lower), q_low, rtol=1e-5, atol=1e-4)
+            np.testing.assert_allclose(np.asarray(out.new_vector), vec, rtol=1e-5, atol=1e-4)
+            here = numpy_sawtooth(ref, 0, b.astype(np.float64))
+            np.testing.assert_allclose(float(out.upper_here), here, rtol=1e-5, atol=1e-4)
+            lo_here = np.max(ref["vals"].astype(np.float64) @ b)
+            np.testing.assert_allclose(float(out.lower_here), lo_here, rtol=1e-5, atol=1e-4)
+            if saw_rows >= 64:
+                np.testing.assert_allclose(np.asarray(out.q_upper), q_up, rtol=1e-5, atol=1e-4)
+            else:
+                assert np.all(np.asarray(out.q_upper) >= q_up - 1e-4)
+
+
+@pytest.mark.parametrize("saw_rows", [64, 2])
+def test_backup_bounds_at_the_node_are_its_own_sawtooth_and_best_vector(saw_rows):
+    """upper_here / lower_here of a backup are the bounds at the node's own belief (the
+    sawtooth over x's points, the best of x's vectors), also when the sawtooth is capped to
+    the loosest successor rows (the node's row then rides at the end of the selection)."""
+    model = mixed_momdp(0)
+    pm = prepare(model)
+    rng = np.random.default_rng(7)
+    st, ref = random_state(pm, rng)
+    cfg = S.SolverConfig(tier_saw_rows=saw_rows, saw_rows=saw_rows)
+    for _ in range(3):
+        x = int(rng.integers(model.num_x))
+        b = rng.random(pm.shape[2]) ** 2 + 0.01
+        b = (b / b.sum()).astype(np.float32)
+        out = S.backup_point(pm, st, np.int32(x), b, False, cfg)
+        bb = b.astype(np.float64)
+        np.testing.assert_allclose(float(out.upper_here), numpy_sawtooth(ref, x, bb),
+                                   rtol=1e-5, atol=1e-4)
+        mine = ref["vals"][ref["own"] == x].astype(np.float64)
+        np.testing.assert_allclose(float(out.lower_here), np.max(mine @ bb), rtol=1e-5, atol=1e-4)
+
+
+def test_point_chunk_halves_to_the_8192_entry_budget_but_not_below_4():
+    """The sawtooth's points per chunk: the chunk halved while a [CH, Y] block exceeds 8192
+    entries, never below 4; brute force over chunk sizes and belief lengths."""
+    for chunk in (1, 4, 16, 64, 256):
+        for y_n in (1, 2, 3, 100, 128, 129, 2048, 4096, 20000):
+            # the fewest halvings k that reach the budget or the floor
+            want = next(chunk >> k for k in range(40)
+                        if chunk >> k <= 4 or (chunk >> k) * y_n <= 8192)
+            assert _point_chunk(chunk, y_n) == want, (chunk, y_n)
+    assert _point_chunk(64, 2) == 64            # short beliefs keep the whole chunk
+    assert _point_chunk(64, 2048) == 4          # RockSample_11_11's documented case
+    assert _point_chunk(64, 4096) == 4          # never 0 (a chunk of 0 points never ends)
