@@ -89,3 +89,47 @@ def test_point_chunk_halves_to_the_8192_entry_budget_but_not_below_4():
     assert _point_chunk(64, 2) == 64            # short beliefs keep the whole chunk
     assert _point_chunk(64, 2048) == 4          # RockSample_11_11's documented case
     assert _point_chunk(64, 4096) == 4          # never 0 (a chunk of 0 points never ends)
+
+
+# --- round.py -------------------------------------------------------------------------------
+
+def test_start_probs_weigh_the_greedy_root_action_its_plausible_rivals_and_the_gap():
+    """Hand-computed start distribution of a root split: the upper-greedy action weight 1,
+    another action whose upper Q reaches the best lower Q weight `explore`, the rest 0; times
+    the entry's p(o | b0, a) and its gap. Without a split: weight times gap. And when no entry
+    of a plausible action carries weight, the fallback is the start weights (a distribution,
+    never 0 / 0)."""
+    from types import SimpleNamespace
+    import jax.numpy as jnp
+    from avr.pomdp.solver.round import start_probs
+    cfg = S.SolverConfig(explore=0.25)
+    lo_r, up_r = jnp.array([0.0, 1.0, 2.0, 0.0]), jnp.array([1.0, 3.0, 3.0, 3.0])  # gaps 1 2 1 3
+    q_lo, q_up = jnp.array([0.0, 5.0, 1.0]), jnp.array([6.0, 7.0, 4.0])
+    st = SimpleNamespace(start_action=jnp.array([0, 0, 1, 2]),
+                         start_weight=jnp.array([0.3, 0.2, 0.4, 0.1]))
+    p = np.asarray(start_probs(None, st, cfg, lo_r, up_r, q_lo, q_up))
+    # w = (0.25, 1, 0): action 0 plausible (6 >= 5), action 1 greedy (7), action 2 not (4 < 5)
+    want = np.array([0.25 * 0.3 * 1, 0.25 * 0.2 * 2, 1.0 * 0.4 * 1, 0.0])
+    np.testing.assert_allclose(p, want / want.sum(), rtol=1e-6)
+    flat = SimpleNamespace(start_action=jnp.array([-1, -1, -1, -1]), start_weight=st.start_weight)
+    p = np.asarray(start_probs(None, flat, cfg, lo_r, up_r, q_lo, q_up))
+    want = np.array([0.3 * 1, 0.2 * 2, 0.4 * 1, 0.1 * 3])
+    np.testing.assert_allclose(p, want / want.sum(), rtol=1e-6)
+    # No entry of the greedy action 1, and action 0 / 2 implausible: every p is 0.
+    none = SimpleNamespace(start_action=jnp.array([0, 0, 2, 2]), start_weight=st.start_weight)
+    p = np.asarray(start_probs(None, none, cfg, lo_r, up_r, jnp.array([0.0, 9.0, 0.0]), q_up))
+    np.testing.assert_allclose(p, np.asarray(st.start_weight) / 1.0, rtol=1e-6)
+
+
+def test_round_start_activates_exactly_the_first_n_active_trials():
+    """n_active trial slots of B run; the others start stopped."""
+    import jax
+    import jax.numpy as jnp
+    from test_solver import tiger
+    pm = prepare(tiger())
+    cfg = S.resolve(S.SolverConfig(trials=5), float(np.asarray(pm.discount)), pm.shape[2])
+    st = S.init(pm, cfg, capacity=(64, 64))
+    for n in (0, 2, 5):
+        c, *_ = S.round_start(pm, st, jax.random.key(0), jnp.bool_(True), cfg,
+                              n_active=jnp.int32(n))
+        np.testing.assert_array_equal(np.asarray(c.active), np.arange(5) < n)
