@@ -133,3 +133,51 @@ def test_round_start_activates_exactly_the_first_n_active_trials():
         c, *_ = S.round_start(pm, st, jax.random.key(0), jnp.bool_(True), cfg,
                               n_active=jnp.int32(n))
         np.testing.assert_array_equal(np.asarray(c.active), np.arange(5) < n)
+
+
+def numpy_capped_upper(model, ref, x, b, cap):
+    """q_upper [A] of a backup whose sawtooth is capped to `cap` successor rows: every live
+    (a, x', o) row gets b . corner, and the `cap` rows where that exceeds the best lower
+    vector the most get the sawtooth instead (backup_point's documented rule), by enumeration."""
+    nx, ny = np.asarray(model.next_x), np.asarray(model.next_y)
+    p, obs = np.asarray(model.next_prob, np.float64), np.asarray(model.observation, np.float64)
+    r, gamma = np.asarray(model.reward, np.float64), float(model.discount)
+    a_n, x_n, y_n, k_n = p.shape
+    rows = []                                   # (a, t, owner)
+    for a in range(a_n):
+        for xp in range(x_n):
+            for o in range(obs.shape[-1]):
+                t = np.zeros(y_n)
+                for y in range(y_n):
+                    for k in range(k_n):
+                        if nx[a, x, y, k] == xp:
+                            t[ny[a, x, y, k]] += b[y] * p[a, x, y, k] * obs[a, xp, ny[a, x, y, k], o]
+                if t.sum() > 0:
+                    rows.append((a, t, xp))
+    corner = [t @ ref["corner"][xp].astype(np.float64) for _, t, xp in rows]
+    lower = [np.max(ref["vals"][ref["own"] == xp].astype(np.float64) @ t) for _, t, xp in rows]
+    loose = np.asarray(corner) - np.asarray(lower)
+    top = set(np.argsort(-loose)[:cap].tolist())
+    q = np.array([r[a, x] @ b for a in range(a_n)])
+    for i, (a, t, xp) in enumerate(rows):
+        q[a] += gamma * (numpy_sawtooth(ref, xp, t) if i in top else corner[i])
+    return q
+
+
+@pytest.mark.parametrize("cap", [2, 5])
+def test_capped_sawtooth_goes_to_the_loosest_rows_only(cap):
+    """With saw_rows = cap below the A * L successor rows, the upper Q-values are the corner
+    interpolation everywhere but at the `cap` loosest live rows (not the sawtooth at every row,
+    which the tiered kernel would give)."""
+    model = mixed_momdp(1)
+    pm = prepare(model)
+    rng = np.random.default_rng(11)
+    st, ref = random_state(pm, rng)
+    cfg = S.SolverConfig(tier_saw_rows=cap, saw_rows=cap)
+    for _ in range(3):
+        x = int(rng.integers(model.num_x))
+        b = rng.random(pm.shape[2]) + 0.05
+        b = (b / b.sum()).astype(np.float32)
+        out = S.backup_point(pm, st, np.int32(x), b, False, cfg)
+        want = numpy_capped_upper(model, ref, x, b.astype(np.float64), cap)
+        np.testing.assert_allclose(np.asarray(out.q_upper), want, rtol=1e-5, atol=1e-4)
