@@ -181,3 +181,84 @@ def test_capped_sawtooth_goes_to_the_loosest_rows_only(cap):
         out = S.backup_point(pm, st, np.int32(x), b, False, cfg)
         want = numpy_capped_upper(model, ref, x, b.astype(np.float64), cap)
         np.testing.assert_allclose(np.asarray(out.q_upper), want, rtol=1e-5, atol=1e-4)
+
+
+# --- prune.py -------------------------------------------------------------------------------
+
+def _vec(values, owners, children=None):
+    lv = np.asarray(values, np.float32)
+    n, y_n = lv.shape
+    lc = np.full((n, 1), -1, np.int32) if children is None else np.asarray(children, np.int32)
+    return (lv, lv.copy(), np.arange(n, dtype=np.int32) % 3, np.asarray(owners, np.int32), lc)
+
+
+def test_drop_dominated_by_hand_keeps_the_first_of_ties_and_redirects_children():
+    """Owner 0: (2, 2) dominates (1, 1); owner 1: (0, 3) and (3, 0), neither dominates; owner 2:
+    two equal vectors, the first kept. The child pointing at the dropped (1, 1) now points at
+    (2, 2), renumbered."""
+    from avr.pomdp.solver.prune import _drop_dominated
+    vec = _vec([[1, 1], [2, 2], [0, 3], [3, 0], [1, 1], [1, 1]], [0, 0, 1, 1, 2, 2],
+               [[-1], [-1], [0], [-1], [-1], [-1]])
+    lv, lb, la, lo, lc = _drop_dominated(vec)
+    np.testing.assert_array_equal(lv, [[2, 2], [0, 3], [3, 0], [1, 1]])
+    np.testing.assert_array_equal(lo, [0, 1, 1, 2])
+    np.testing.assert_array_equal(la, [1, 2, 0, 1])
+    np.testing.assert_array_equal(lc[:, 0], [-1, 0, -1, -1])
+
+
+def test_prune_vectors_keeps_the_best_at_each_witness_and_everything_past_the_deadline():
+    """Owner 0's vectors (1, 0), (0, 1), (0.4, 0.4) created at (1, 0), (0, 1), (0.5, 0.5): at
+    the last the first two tie at 0.5 (argmax keeps the first), so (0.4, 0.4) is best nowhere
+    and goes; owner 1's one vector stays. A deadline already past keeps every vector."""
+    import time
+    from avr.pomdp.solver.prune import prune_vectors
+    lv = np.array([[1, 0], [0, 1], [0.4, 0.4], [0.2, 0.1]], np.float32)
+    lb = np.array([[1, 0], [0, 1], [0.5, 0.5], [0.5, 0.5]], np.float32)
+    vec = (lv, lb, np.array([0, 1, 2, 0], np.int32), np.array([0, 0, 0, 1], np.int32),
+           np.full((4, 1), -1, np.int32))
+    pts = (np.zeros((0, 2), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int32))
+    starts = (np.array([0], np.int32), np.array([[1.0, 0.0]], np.float32))
+    init_y = np.array([[0.0, 1.0], [0.5, 0.5]], np.float32)
+    out = prune_vectors(vec, pts, starts, init_y)
+    np.testing.assert_array_equal(out[0], lv[[0, 1, 3]])
+    out = prune_vectors(vec, pts, starts, init_y, until=time.perf_counter() - 1.0)
+    np.testing.assert_array_equal(out[0], lv)
+    np.testing.assert_array_equal(out[3], vec[3])
+
+
+def numpy_saw(pb, pv, corner, b):
+    """The sawtooth at belief b over points (pb, pv) with corner values, by the formula."""
+    val = b @ corner
+    best = 0.0
+    for p, v in zip(pb, pv):
+        sup = p > 0
+        best = min(best, np.min(b[sup] / p[sup]) * (v - p @ corner))
+    return val + best
+
+
+def test_prune_points_by_hand_and_lossless_at_random_beliefs():
+    """Hand case (corner 0): (0.5, 0.5) at -1 makes (0.5, 0.5) at -0.5 redundant, (1, 0) at
+    -0.2 is not (the first point's term is 0 there), (0, 1) at +0.3 never lowers the bound.
+    Then random points of two owners: the pruned set gives the same sawtooth at 300 random
+    beliefs and at every point, and it does drop some."""
+    from avr.pomdp.solver.prune import prune_points
+    pb = np.array([[0.5, 0.5], [0.5, 0.5], [1.0, 0.0], [0.0, 1.0]], np.float32)
+    pv = np.array([-1.0, -0.5, -0.2, 0.3], np.float32)
+    kb, kv, ko = prune_points((pb, pv, np.zeros(4, np.int32)), np.zeros((1, 2)))
+    np.testing.assert_array_equal(kb, pb[[0, 2]])
+    np.testing.assert_array_equal(kv, pv[[0, 2]])
+    rng = np.random.default_rng(5)
+    y_n, m = 4, 40
+    corner = rng.uniform(1, 2, (2, y_n))
+    pb = rng.random((m, y_n)) * (rng.random((m, y_n)) > 0.3) + 1e-3 * (np.arange(y_n) == 0)
+    pb = (pb / pb.sum(-1, keepdims=True)).astype(np.float32)
+    po = (np.arange(m) % 2).astype(np.int32)
+    pv = (np.sum(pb * corner[po], -1) - rng.uniform(-0.2, 1, m)).astype(np.float32)
+    kb, kv, ko = prune_points((pb, pv, po), corner)
+    assert 0 < len(kv) < m
+    for x in (0, 1):
+        for b in list(rng.dirichlet(np.ones(y_n), 300)) + list(pb[po == x].astype(np.float64)):
+            np.testing.assert_allclose(
+                numpy_saw(kb[ko == x].astype(np.float64), kv[ko == x], corner[x], b),
+                numpy_saw(pb[po == x].astype(np.float64), pv[po == x], corner[x], b),
+                rtol=1e-6, atol=1e-6)
