@@ -262,3 +262,86 @@ def test_prune_points_by_hand_and_lossless_at_random_beliefs():
                 numpy_saw(kb[ko == x].astype(np.float64), kv[ko == x], corner[x], b),
                 numpy_saw(pb[po == x].astype(np.float64), pv[po == x], corner[x], b),
                 rtol=1e-6, atol=1e-6)
+
+
+# --- anytime.py -----------------------------------------------------------------------------
+
+def test_trivial_result_is_the_constant_reward_bounds_by_hand():
+    """Tiger (rewards -100 .. 10, discount 0.95): one constant vector of -100 / 0.05 = -2000
+    over the S = 2 states, upper 10 / 0.05 = 200; a MOMDP gets one per observed value."""
+    from avr.pomdp.solver.anytime import _trivial_result
+    from test_solver import tiger
+    res = _trivial_result(tiger(0.95), 0.0)
+    assert res.lower == pytest.approx(-2000.0, rel=1e-6)
+    assert res.upper == pytest.approx(200.0, rel=1e-6)
+    np.testing.assert_allclose(res.alphas.values, np.full((1, 2), -2000.0), rtol=1e-6)
+    model = mixed_momdp(0, x_n=4, y_n=3, a_n=4, discount=0.8)
+    r = np.asarray(model.reward)
+    res = _trivial_result(model, 0.0)
+    assert res.lower == pytest.approx(r.min() / 0.2, rel=1e-6)
+    assert res.upper == pytest.approx(r.max() / 0.2, rel=1e-6)
+    assert res.alphas.values.shape == (4, 3)
+    np.testing.assert_array_equal(res.alphas.x, np.arange(4))
+
+
+def _deadline_spy(monkeypatch, refuse):
+    """Replace anytime's before_deadline by one that records (until, which) and refuses
+    (returns None, as a call that would overrun) the calls named in `refuse`: 'bounds' (the
+    bounds at b0), 'compile' (the round's compilation), 'round' (the first round)."""
+    from avr.pomdp.solver import anytime
+    real, calls = anytime.before_deadline, []
+
+    def spy(until, f):
+        which = "compile" if f.__code__.co_name == "compile_round" else \
+            "round" if "fresh" in f.__code__.co_freevars else "bounds"
+        calls.append((which, until))
+        return None if which in refuse else real(until, f)
+    monkeypatch.setattr(anytime, "before_deadline", spy)
+    return calls
+
+
+def test_bounds_that_cannot_compile_in_time_are_the_reward_bounds(monkeypatch):
+    """When the bounds at b0 cannot be had before the deadline, solve reports R_min / (1 - g)
+    and R_max / (1 - g): Tiger's -2000 and 200."""
+    from test_solver import tiger
+    _deadline_spy(monkeypatch, {"bounds", "compile", "round"})
+    res = S.solve(tiger(0.95), timeout=30.0, compile_grace=0.0)
+    assert res.history[0]["lower"] == pytest.approx(-2000.0, rel=1e-6)
+    assert res.history[0]["upper"] == pytest.approx(200.0, rel=1e-6)
+    assert res.upper == pytest.approx(200.0, rel=1e-6)
+
+
+def test_first_round_runs_under_a_deadline_5_percent_past_the_timeout(monkeypatch):
+    """The first round (cost unknown) may end up to 0.05 x timeout past the deadline; if it
+    cannot, solve stops with the bounds it has, after no round."""
+    from test_solver import tiger
+    calls = _deadline_spy(monkeypatch, {"round"})
+    timeout = 40.0
+    res = S.solve(tiger(0.95), timeout=timeout, compile_grace=0.0)
+    until = dict(calls)
+    assert "round" in until and "bounds" in until
+    # compile_grace 0: the bounds' deadline is the timeout's
+    assert until["round"] - until["bounds"] == pytest.approx(0.05 * timeout, abs=1e-6)
+    assert len(res.history) == 1 and res.upper == pytest.approx(res.history[0]["upper"])
+    assert res.lower <= res.upper
+
+
+def test_ensure_room_prunes_redundant_points_when_their_buffer_is_full():
+    """A full point buffer drops the points the sawtooth does not need before growing: of two
+    points at (0.5, 0.5) the higher is redundant (hand case), so one point stays."""
+    from avr.pomdp.solver.anytime import _ensure_room
+    from test_solver import tiger
+    pm = prepare(tiger(0.95))
+    cfg = S.resolve(S.SolverConfig(), float(np.asarray(pm.discount)), pm.shape[2])
+    st = S.init(pm, cfg, capacity=(64, 8))
+    corner = np.asarray(st.corner)[0].astype(np.float64)
+    b = np.array([[0.5, 0.5], [0.5, 0.5]], np.float32)
+    c = float(b[0] @ corner)
+    pts = (b, np.array([c - 5.0, c - 2.0], np.float32), np.zeros(2, np.int32))
+    vec = (np.full((1, 2), -2000.0, np.float32), np.full((1, 2), 0.5, np.float32),
+           np.zeros(1, np.int32), np.zeros(1, np.int32))
+    st = S.with_contents(st, vec, pts, (64, 8))
+    assert int(st.num_upper) == 2
+    out = _ensure_room(pm, st, cfg, per_round=7)             # 2 + 7 > 8: the buffer is full
+    assert int(out.num_upper) == 1
+    np.testing.assert_allclose(np.asarray(out.upper_values)[:1], [c - 5.0], rtol=1e-6)
