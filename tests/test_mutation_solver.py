@@ -345,3 +345,42 @@ def test_ensure_room_prunes_redundant_points_when_their_buffer_is_full():
     out = _ensure_room(pm, st, cfg, per_round=7)             # 2 + 7 > 8: the buffer is full
     assert int(out.num_upper) == 1
     np.testing.assert_allclose(np.asarray(out.upper_values)[:1], [c - 5.0], rtol=1e-6)
+
+
+# --- reduce.py ------------------------------------------------------------------------------
+
+def _ring_at_zero(reward_scale=1.0):
+    """test_solver's hidden ring with the position known at the start (x = 0): every reachable
+    belief stays inside one position's pair of states {2x, 2x + 1} (hand: 4 blocks of 2)."""
+    from test_solver import hidden_ring
+    m = hidden_ring()
+    b0 = np.zeros(m.num_states, np.float32)
+    b0[:2] = 0.5
+    return m.replace(initial_belief=b0, reward=np.asarray(m.reward, np.float32) * reward_scale)
+
+
+def test_unstack_and_reduce_batch_take_a_stack_and_refuse_a_single_or_mixed_model():
+    """A stacked model of 2 variants unstacks into 2; a single model is refused, and so are
+    POMDPs mixed with MOMDPs. Block-structured variants are reduced as each alone would be
+    (hand partition: s -> block s // 2, index s % 2)."""
+    from avr.pomdp.model import ModelError, stack
+    from avr.pomdp.solver.reduce import blocks_to_momdp, observed_blocks, unstack_models
+    a, b = _ring_at_zero(1.0), _ring_at_zero(2.0)
+    block, index, sizes = observed_blocks(a)
+    s = np.arange(a.num_states)
+    np.testing.assert_array_equal(block[:, None] == block[None, :], (s // 2)[:, None] == (s // 2)[None, :])
+    np.testing.assert_array_equal(index, [np.sum(block[:i] == block[i]) for i in s])
+    np.testing.assert_array_equal(sizes, [2, 2, 2, 2])
+    got = unstack_models(stack([a, b]))
+    assert len(got) == 2
+    np.testing.assert_allclose(np.asarray(got[1].reward), np.asarray(b.reward))
+    with pytest.raises(ModelError, match="not a stacked batch"):
+        unstack_models(a)
+    with pytest.raises(ModelError, match="all be POMDPs or all MOMDPs"):
+        S.reduce_batch([a, as_momdp(a)], S.SolverConfig())
+    moms, reds = S.reduce_batch([a, b], S.SolverConfig())
+    for m, mo, red in zip((a, b), moms, reds):
+        want = blocks_to_momdp(m, block, index, sizes)
+        assert red.flat is m and red.flat_map is not None
+        for f in ("next_x", "next_y", "next_prob", "observation", "reward", "initial_x", "initial_y"):
+            np.testing.assert_allclose(np.asarray(getattr(mo, f)), np.asarray(getattr(want, f)))
