@@ -164,12 +164,13 @@ def numpy_capped_upper(model, ref, x, b, cap):
     return q
 
 
-@pytest.mark.parametrize("cap", [2, 5])
+@pytest.mark.parametrize("cap", [2, 5, 27])
 def test_capped_sawtooth_goes_to_the_loosest_rows_only(cap):
     """With saw_rows = cap below the A * L successor rows, the upper Q-values are the corner
     interpolation everywhere but at the `cap` loosest live rows (not the sawtooth at every row,
-    which the tiered kernel would give)."""
-    model = mixed_momdp(1)
+    which the tiered kernel would give). Cap 27: the model's tiers hold 40 row slots per owner
+    (4 x 1 x 12, 4 x 1 x 10, 4 x 2 x 9), so the tiered kernel is not allowed."""
+    model = mixed_momdp(0)
     pm = prepare(model)
     rng = np.random.default_rng(11)
     st, ref = random_state(pm, rng)
