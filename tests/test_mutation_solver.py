@@ -385,3 +385,26 @@ def test_unstack_and_reduce_batch_take_a_stack_and_refuse_a_single_or_mixed_mode
         assert red.flat is m and red.flat_map is not None
         for f in ("next_x", "next_y", "next_prob", "observation", "reward", "initial_x", "initial_y"):
             np.testing.assert_allclose(np.asarray(getattr(mo, f)), np.asarray(getattr(want, f)))
+
+
+def test_first_trial_step_takes_the_upper_greedy_action():
+    """With explore 0 every trial's first action is the argmax of the upper Q-values at its
+    start (the tie-break noise is 1e-6 of the improvement tolerance, far below any gap). Tiger
+    at b0: listen (upper Q about -1 + 0.95 x 200 against -45 + ... for opening) is greedy, so
+    every trial moves to a listen posterior (0.85, 0.15) or (0.15, 0.85), never to the uniform
+    belief an opening gives."""
+    import jax
+    import jax.numpy as jnp
+    from test_solver import tiger
+    pm = prepare(tiger(0.95))
+    cfg = S.resolve(S.SolverConfig(trials=16, explore=0.0), float(np.asarray(pm.discount)),
+                    pm.shape[2])
+    st = S.init(pm, cfg, capacity=(64, 64))
+    b0 = np.asarray(st.start_beliefs)[0]
+    out = S.backup_point(pm, st, np.int32(0), b0, True, cfg)
+    q = np.asarray(out.q_upper)
+    assert int(np.argmax(q)) == 0 and q[0] > np.max(q[1:]) + 1.0
+    c, eps_t, _, _ = S.round_start(pm, st, jax.random.key(3), jnp.bool_(True), cfg)
+    c = S.trial_step(pm, eps_t, c, cfg)
+    nb = np.asarray(c.belief)
+    np.testing.assert_allclose(np.abs(nb[:, 0] - 0.5), 0.35, atol=1e-5)
