@@ -408,3 +408,23 @@ def test_first_trial_step_takes_the_upper_greedy_action():
     c = S.trial_step(pm, eps_t, c, cfg)
     nb = np.asarray(c.belief)
     np.testing.assert_allclose(np.abs(nb[:, 0] - 0.5), 0.35, atol=1e-5)
+    # A near tie: a second listen, 70 % accurate, costing 1e-3 more. Its upper Q at b0 is
+    # exactly 1e-3 lower (no sawtooth points yet: both successors' corner values sum to
+    # b0 . T . corner, the same), 50 times the improvement tolerance (1e-8 x 110 x 20 =
+    # 2.2e-5), so the greedy action is still the first listen, in every trial.
+    from avr.pomdp.model import make_pomdp
+    t = np.zeros((4, 2, 2))
+    t[0] = t[1] = np.eye(2)
+    t[2] = t[3] = 0.5
+    z = np.full((4, 2, 2), 0.5)
+    z[0] = [[0.85, 0.15], [0.15, 0.85]]
+    z[1] = [[0.7, 0.3], [0.3, 0.7]]
+    r = np.array([[-1.0, -1.0], [-1.001, -1.001], [-100.0, 10.0], [10.0, -100.0]])
+    pm = prepare(make_pomdp(t, z, r, 0.95, np.array([0.5, 0.5])))
+    st = S.init(pm, cfg, capacity=(64, 64))
+    q = np.asarray(S.backup_point(pm, st, np.int32(0), b0, True, cfg).q_upper)
+    np.testing.assert_allclose(q[0] - q[1], 1e-3, rtol=1e-2)
+    for k in range(3):
+        c, eps_t, _, _ = S.round_start(pm, st, jax.random.key(k), jnp.bool_(True), cfg)
+        nb = np.asarray(S.trial_step(pm, eps_t, c, cfg).belief)
+        np.testing.assert_allclose(np.abs(nb[:, 0] - 0.5), 0.35, atol=1e-5)
