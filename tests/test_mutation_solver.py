@@ -428,3 +428,21 @@ def test_first_trial_step_takes_the_upper_greedy_action():
         c, eps_t, _, _ = S.round_start(pm, st, jax.random.key(k), jnp.bool_(True), cfg)
         nb = np.asarray(S.trial_step(pm, eps_t, c, cfg).belief)
         np.testing.assert_allclose(np.abs(nb[:, 0] - 0.5), 0.35, atol=1e-5)
+
+
+# --- bounds.py ------------------------------------------------------------------------------
+
+def test_prepared_structure_fields_are_static_and_prepare_batch_refuses_no_models():
+    """Prepared's structure fields (static_a, other_a, num_groups, ...) are static metadata,
+    not pytree leaves: every leaf is an array (a Python int leaf would be traced under jit and
+    retrace per value). prepare_batch([]) is a ModelError naming the call."""
+    import jax
+    from avr.pomdp.bounds import prepare_batch
+    from avr.pomdp.model import ModelError
+    pm = prepare(mixed_momdp(0))
+    leaves, treedef = jax.tree_util.tree_flatten(pm)
+    assert all(hasattr(leaf, "shape") and hasattr(leaf, "dtype") for leaf in leaves), \
+        [type(leaf).__name__ for leaf in leaves if not hasattr(leaf, "shape")]
+    assert pm.num_groups >= 1 and isinstance(pm.num_groups, int)
+    with pytest.raises(ModelError, match="prepare_batch: no models given"):
+        prepare_batch([])
