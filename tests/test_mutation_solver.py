@@ -446,3 +446,13 @@ def test_prepared_structure_fields_are_static_and_prepare_batch_refuses_no_model
     assert pm.num_groups >= 1 and isinstance(pm.num_groups, int)
     with pytest.raises(ModelError, match="prepare_batch: no models given"):
         prepare_batch([])
+    # Two variants of one structure (rewards x 1 and x 2): each variant's leaves are what
+    # prepare gives it alone (same support, so the same index tables).
+    m = mixed_momdp(0)
+    m2 = m.replace(reward=np.asarray(m.reward) * 2.0)
+    pb = prepare_batch([m, m2])
+    for i, mi in enumerate((m, m2)):
+        one = prepare(mi)
+        for f in ("reward", "next_prob", "observation", "succ", "live_x"):
+            np.testing.assert_allclose(np.asarray(getattr(pb, f))[i] if f in ("reward", "next_prob", "observation")
+                                       else np.asarray(getattr(pb, f)), np.asarray(getattr(one, f)))
