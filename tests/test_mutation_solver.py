@@ -456,3 +456,23 @@ def test_prepared_structure_fields_are_static_and_prepare_batch_refuses_no_model
         for f in ("reward", "next_prob", "observation", "succ", "live_x"):
             np.testing.assert_allclose(np.asarray(getattr(pb, f))[i] if f in ("reward", "next_prob", "observation")
                                        else np.asarray(getattr(pb, f)), np.asarray(getattr(one, f)))
+
+
+def test_root_successors_of_tiger_by_hand():
+    """b0 = (0.7, 0.3). Listen: p(o = left) = 0.7 x 0.85 + 0.3 x 0.15 = 0.64, posterior
+    (0.595, 0.045) / 0.64; opening resets: each o at 0.5 with the uniform posterior. R(b0, a) =
+    b0 . R(a)."""
+    from test_solver import tiger
+    m = tiger(0.95).replace(initial_belief=np.array([0.7, 0.3], np.float32))
+    succ, r0 = S.root_successors(m)
+    got = {(a, o): (pr, t) for a, o, pr, t in succ}
+    assert sorted(got) == [(a, o) for a in range(3) for o in range(2)]
+    np.testing.assert_allclose(got[0, 0][0], 0.64, rtol=1e-6)
+    np.testing.assert_allclose(got[0, 1][0], 0.36, rtol=1e-6)
+    np.testing.assert_allclose(got[0, 0][1], np.array([0.595, 0.045]) / 0.64, rtol=1e-6)
+    np.testing.assert_allclose(got[0, 1][1], np.array([0.105, 0.255]) / 0.36, rtol=1e-6)
+    for a in (1, 2):
+        for o in (0, 1):
+            np.testing.assert_allclose(got[a, o][0], 0.5, rtol=1e-6)
+            np.testing.assert_allclose(got[a, o][1], [0.5, 0.5], rtol=1e-6)
+    np.testing.assert_allclose(r0, [-1.0, -0.7 * 100 + 0.3 * 10, 0.7 * 10 - 0.3 * 100], rtol=1e-6)
