@@ -476,3 +476,21 @@ def test_root_successors_of_tiger_by_hand():
             np.testing.assert_allclose(got[a, o][0], 0.5, rtol=1e-6)
             np.testing.assert_allclose(got[a, o][1], [0.5, 0.5], rtol=1e-6)
     np.testing.assert_allclose(r0, [-1.0, -0.7 * 100 + 0.3 * 10, 0.7 * 10 - 0.3 * 100], rtol=1e-6)
+
+
+def test_solve_records_a_compile_time_per_round_shape(monkeypatch, capsys):
+    """Each round shape solve uses gets its compile time recorded (the time guard reads the
+    last one when the buffers grow; AVR_SOLVER_DEBUG prints the list): a Tiger solve compiles
+    (or loads) at least one round shape, so the list is not empty."""
+    import re
+    from test_solver import tiger
+    monkeypatch.setenv("AVR_SOLVER_DEBUG", "1")
+    res = S.solve(tiger(0.95), timeout=60.0, precision=1e-2)
+    assert res.upper - res.lower <= 1e-2 + 1e-6
+    err = capsys.readouterr().err
+    got = re.search(r"solver: compile \[([^\]]*)\] s, rounds \[([^\]]*)\] s", err)
+    assert got, err
+    compiles = [float(v) for v in got.group(1).split(",") if v.strip()]
+    rounds = [float(v) for v in got.group(2).split(",") if v.strip()]
+    assert len(compiles) >= 1 and len(rounds) >= 1
+    assert all(t >= 0 for t in compiles + rounds)
