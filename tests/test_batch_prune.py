@@ -152,3 +152,25 @@ def test_caps_must_leave_room_for_a_trial_step():
         solve_batch(momdp_variants(), CFG, steps=1, capacity=(256, 512), point_cap=3)
     with pytest.raises(ValueError, match="vector_cap"):
         solve_batch(momdp_variants(), CFG, steps=1, capacity=(256, 512), vector_cap=3)
+
+
+@pytest.mark.parametrize("block_entries", [1 << 24, 64 * 5, 64 * 7])
+def test_witness_keep_in_blocks_matches_numpy(block_entries, monkeypatch):
+    """`compact`'s witness rule, scored a block of witnesses at a time (one block, blocks of 5
+    and of 7 witnesses, the last one padded), keeps exactly the vectors that a NumPy loop finds
+    best for their owner at a stored vector's creation belief, a point or a start node."""
+    from avr.pomdp.solver import state as S
+    monkeypatch.setattr(S, "WITNESS_BLOCK_ENTRIES", block_entries)
+    pm, st, vec, pts = fabricated(3)
+    got = np.asarray(jax.jit(S._witness_keep)(st))
+    n = int(st.num_lower)
+    lv, lb, lo = (np.asarray(a)[:n] for a in (st.lower_values, st.lower_beliefs, st.lower_owner))
+    wit = np.concatenate([lb, pts[0], np.asarray(st.start_beliefs)], 0)
+    wit_own = np.concatenate([lo, pts[2], np.asarray(st.start_x)], 0)
+    want = np.zeros(len(got), bool)
+    for b, x in zip(wit, wit_own):
+        mine = np.nonzero(lo == x)[0]
+        if len(mine):
+            want[mine[np.argmax(lv[mine] @ b)]] = True
+    np.testing.assert_array_equal(got, want)
+    assert 0 < want.sum() < n                   # some vectors are kept, some are not

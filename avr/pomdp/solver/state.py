@@ -210,6 +210,11 @@ def capacities(config: SolverConfig, prepared: Prepared):
     within [init_*, max_*], with room for two rounds."""
     a_n, x_n, y_n = prepared.reward.shape[-3:]
     per_round = config.trials * trial_depth(config, float(np.max(np.asarray(prepared.discount))), y_n)
+    return buffer_capacity(config, a_n, x_n, y_n, per_round)
+
+
+def buffer_capacity(config: SolverConfig, a_n: int, x_n: int, y_n: int, per_round: int):
+    """`capacities` from the shapes and the most insertions of one round (trials x depth)."""
     budget = lambda per_row, most: min(most, 1 << max(int(config.buffer_bytes // per_row).bit_length() - 1, 0))
     # (the init_* floors give way to the byte budget only for very long beliefs, Y > 2048)
     n_cap = pow2(max(min(config.init_vectors, budget(1, config.max_vectors),
@@ -387,21 +392,44 @@ def host_contents(st: SolverState):
     return vec, pts
 
 
-def _witness_keep(st: SolverState, extra_beliefs=None, extra_owner=None) -> Array:
+# Witness scores computed per block of witnesses: at most this many [W, N] entries at once. The
+# whole [W, N] matrix at the largest buffers (W = N + U = 98,304 witnesses, N = 32,768 vectors)
+# is 12.9 GB, which the compiled program would reserve even when compaction never runs.
+WITNESS_BLOCK_ENTRIES = 1 << 24
+
+
+def _witness_keep(st: SolverState) -> Array:
     """In-graph: the vectors that are best (for their owner) at some witness belief: the stored
     vectors' creation beliefs, the upper-bound points and the start nodes. -> [N] bool.
-    Any subset of valid lower-bound vectors is a valid lower bound."""
+    Any subset of valid lower-bound vectors is a valid lower bound. The scores are taken a
+    block of witnesses at a time (`WITNESS_BLOCK_ENTRIES`): memory O(block N), not O(W N)."""
     n_cap = st.lower_values.shape[0]
     used_v = jnp.arange(n_cap) < st.num_lower
     used_p = jnp.arange(st.upper_beliefs.shape[0]) < st.num_upper
-    wit = jnp.concatenate([st.lower_beliefs, st.upper_beliefs, st.start_beliefs], 0)
+    wit = jnp.concatenate([st.lower_beliefs, st.upper_beliefs, st.start_beliefs], 0)  # [W, Y]
     wit_own = jnp.concatenate([st.lower_owner, st.upper_owner, st.start_x], 0)
     wit_ok = jnp.concatenate([used_v, used_p, jnp.ones(st.start_x.shape, bool)], 0)
-    score = wit @ st.lower_values.T                                            # [W, N]
-    mine = (wit_own[:, None] == st.lower_owner[None, :]) & used_v[None, :]
-    best = jnp.argmax(jnp.where(mine, score, -jnp.inf), axis=1)                # [W]
-    ok = wit_ok & jnp.any(mine, axis=1)
-    return jnp.zeros(n_cap, bool).at[jnp.where(ok, best, n_cap)].set(True, mode="drop")
+    w_n = wit.shape[0]
+    rows = max(1, min(w_n, WITNESS_BLOCK_ENTRIES // max(n_cap, 1)))
+    blocks = -(-w_n // rows)
+    pad = blocks * rows - w_n
+    if pad:
+        wit = jnp.concatenate([wit, jnp.zeros((pad, wit.shape[1]), wit.dtype)], 0)
+        wit_own = jnp.concatenate([wit_own, jnp.zeros(pad, wit_own.dtype)], 0)
+        wit_ok = jnp.concatenate([wit_ok, jnp.zeros(pad, bool)], 0)
+
+    def block(i, keep):
+        sl = lambda a: jax.lax.dynamic_slice_in_dim(a, i * rows, rows, axis=0)
+        score = sl(wit) @ st.lower_values.T                                   # [rows, N]
+        mine = (sl(wit_own)[:, None] == st.lower_owner[None, :]) & used_v[None, :]
+        best = jnp.argmax(jnp.where(mine, score, -jnp.inf), axis=1)            # [rows]
+        ok = sl(wit_ok) & jnp.any(mine, axis=1)
+        return keep.at[jnp.where(ok, best, n_cap)].set(True, mode="drop")
+
+    keep = jnp.zeros(n_cap, bool)
+    if blocks == 1:
+        return block(0, keep)
+    return jax.lax.fori_loop(0, blocks, block, keep)
 
 
 def newest_keep(st: SolverState, per_owner: int) -> Array:
