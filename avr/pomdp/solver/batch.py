@@ -45,7 +45,8 @@ from avr.pomdp.solver.prune import export
 from avr.pomdp.solver.reduce import reduce_batch, to_flat_vectors
 from avr.pomdp.solver.round import Trials, bounds_at_start, doubled_limit, round_start, trial_step
 from avr.pomdp.solver.setup import batched_bounds, program_cache
-from avr.pomdp.solver.state import SolverState, compact, init, newest_keep, pack_upper
+from avr.pomdp.solver.state import (SolverState, buffer_capacity, compact, init, newest_keep,
+                                    pack_upper)
 
 Array = jax.Array
 
@@ -65,25 +66,37 @@ class BatchResult:
     compile_s: float = 0.0  # of time_s: tracing and compiling the in-graph loop (0 when reused)
 
 
+# solve_batch's config when none is given: `SolverConfig()` with 32 trials per round (not 8).
+# A round's trials run in parallel, and rounds to a gap fall about as 1 / trials (the trials
+# needed do not change): on bench_batch's VPR variants gap 0.5 took 74-395 rounds of 8 trials
+# and 20-90 of 32, for about the same CPU time (docs/performance.md, 26 Dec). On an accelerator
+# the batch costs about what its rounds cost: the trial steps of all variants run in lock step.
+BATCH_CONFIG = SolverConfig(trials=32)
+
+
 def default_capacity(config: SolverConfig, y_n: int, a_n: int = 0, x_n: int = 0,
                      steps: Optional[int] = None, point_cap: int = 0):
     """(N, U) for a batch. With the round budget `steps` (and A, X): room for every insertion the
     budget can make (A * X blind vectors + steps * trials * depth), so that no buffer can fill
     and the program needs no in-graph compaction, as long as that fits config.max_vectors /
-    max_points; else room for four rounds of insertions (at least 1024 vectors). With a point
-    cap (`drive`) no owner holds more than 2 * point_cap points, so the points need no more
-    room than `_point_room`."""
+    max_points; else (and without a budget) the buffers `solve` starts with (`buffer_capacity`:
+    as large as config.buffer_bytes allow per variant, up to max_vectors / max_points), which a
+    full variant compacts in the graph. With a point cap (`drive`) no owner holds more than
+    2 * point_cap points, so the points need no more room than `_point_room`.
+    (The fallback was room for four rounds, at least 1024 vectors: on 256 VPR variants at 512
+    rounds of 4 trials of depth 32 that is (1024, 2048), and compaction then cut every owner to
+    its newest 2048 / (2 X) = 56 points, which stalled the upper bound at gap 1.55 on average,
+    3.66 at most; docs/performance.md.)"""
     per_round = config.trials * config.depth
     pow2 = lambda n: 1 << max(int(n) - 1, 1).bit_length()
+    u_room = _point_room(config, x_n, point_cap) if point_cap and x_n else None
     if steps is not None:
-        u_need = steps * per_round
-        if point_cap and x_n:
-            u_need = min(u_need, _point_room(config, x_n, point_cap))
+        u_need = steps * per_round if u_room is None else min(steps * per_round, u_room)
         n_cap, u_cap = pow2(a_n * x_n + steps * per_round), pow2(u_need)
         if n_cap <= config.max_vectors and u_cap <= config.max_points:
             return n_cap, u_cap
-    n_cap = pow2(max(4 * per_round, 1024))
-    return n_cap, 2 * n_cap
+    n_cap, u_cap = buffer_capacity(config, a_n, x_n, y_n, per_round)
+    return n_cap, u_cap if u_room is None else min(u_cap, pow2(u_room))
 
 
 def _point_room(config: SolverConfig, x_n: int, point_cap: int) -> int:
@@ -424,6 +437,7 @@ def solve_batch(models: Sequence, config: Optional[SolverConfig] = None, key=Non
     one stacked model). Returns each variant's AlphaVectors (with actions and owners: they feed
     `simulate` and `.policy` export) and its lower / upper bound at b0 (valid bounds whatever
     `steps` is). Root splits (`solve` on TagAvoid-like b0) are not done here.
+    config None: `BATCH_CONFIG` (SolverConfig() with 32 trials per round, not `solve`'s 8).
     precision (float or [M] floats >= 0) and steps (int or [M] ints >= 0): each variant's own
     budget; variant i stops once its gap at b0 is within precision[i] or it has run steps[i]
     rounds (`rounds[i]`), and its bounds are those of a one-variant call with that budget. Both
@@ -442,7 +456,7 @@ def solve_batch(models: Sequence, config: Optional[SolverConfig] = None, key=Non
     over solver.trials), and the bounds and policies equal those of the unpadded call (the
     depth is resolved for the real trial count; tests/test_batch.py checks it)."""
     t0 = time.perf_counter()
-    config = SolverConfig() if config is None else config
+    config = BATCH_CONFIG if config is None else config
     key = jax.random.key(0) if key is None else key
     momdps, reds = reduce_batch(models, config)
     prec_m, steps_m = variant_budget(precision, steps, len(momdps))   # [M], [M]
