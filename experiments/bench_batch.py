@@ -23,6 +23,7 @@ within 1%). Writes DIR/bench_batch.{json,md}. --cache-dir: JAX's persistent comp
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import json
 import sys
@@ -82,10 +83,15 @@ def rocksample_variants(n: int):
 def run_task(name, models, params, args):
     from avr.pomdp import solve_batch
     from avr.pomdp.solver import SolverConfig, solve
-    cfg = SolverConfig(trials=args.trials, depth=args.depth)
+    from avr.pomdp.solver.batch import BATCH_CONFIG
+    # --trials / --depth left out: solve_batch's own default config (config=None)
+    given = {k: v for k, v in (("trials", args.trials), ("depth", args.depth)) if v is not None}
+    cfg = dataclasses.replace(BATCH_CONFIG, **given) if given else None
+    shown = cfg or BATCH_CONFIG
     cap = None if not args.vectors else (args.vectors, 2 * args.vectors)
     _log(f"{name}: solve_batch on {len(models)} variants, at most {args.steps} rounds of "
-         f"{cfg.trials} trials of depth {cfg.depth}, capacity {cap or 'default'}, precision "
+         f"{shown.trials} trials of depth {shown.depth or 'from the discount'}"
+         f"{'' if given else ' (solve_batch defaults)'}, capacity {cap or 'default'}, precision "
          f"{args.precision}, point cap {args.point_cap}, vector cap {args.vector_cap} (None: "
          f"solve_batch's defaults)")
     t0 = time.perf_counter()
@@ -93,9 +99,13 @@ def run_task(name, models, params, args):
                       precision=args.precision, capacity=cap, point_cap=args.point_cap,
                       vector_cap=args.vector_cap)
     t_batch = time.perf_counter() - t0
+    gap = res.upper - res.lower
+    # f32 bounds: a gap within precision (1 + 1e-6) counts as met
+    met = gap <= args.precision * (1 + 1e-6)
     _log(f"{name}: batch {t_batch:.1f} s (setup {res.setup_s:.1f}, compile {res.compile_s:.1f}, "
-         f"{int(np.max(res.rounds))} rounds); gap mean {np.mean(res.upper - res.lower):.4g}, "
-         f"max {np.max(res.upper - res.lower):.4g}")
+         f"{int(np.max(res.rounds))} rounds, median {int(np.median(res.rounds))}); gap mean "
+         f"{np.mean(gap):.4g}, max {np.max(gap):.4g}; {int(met.sum())} of {len(met)} variants "
+         f"at gap <= {args.precision}")
     n = len(models)
     k = min(args.sequential, n)
     order = sorted(set(np.linspace(0, n - 1, k).round().astype(int).tolist())) if k else []
@@ -110,19 +120,27 @@ def run_task(name, models, params, args):
         first = lambda ok: next((h["time_s"] for h in r.history if ok(h["lower"])), None)
         seq.append(dict(i=i, lower=r.lower, upper=r.upper, time_s=r.time_s,
                         rounds=len(r.history) - 1,
+                        met=bool(r.upper - r.lower <= args.precision * (1 + 1e-6)),
                         t_within_1pct_of_own=first(lambda v: v >= r.lower - 0.01 * abs(r.lower)),
                         t_to_batch_lower=first(lambda v: v >= res.lower[i] - 1e-6 * abs(res.lower[i]))))
-        _log(f"{name}: solve #{i} {r.time_s:.1f} s  {r.lower:.4f} / {r.upper:.4f}   "
-             f"batch {res.lower[i]:.4f} / {res.upper[i]:.4f}")
+        _log(f"{name}: solve #{i} {r.time_s:.1f} s, {len(r.history) - 1} rounds  "
+             f"{r.lower:.4f} / {r.upper:.4f}   batch {res.lower[i]:.4f} / {res.upper[i]:.4f}, "
+             f"{int(res.rounds[i])} rounds")
     n_seq = len(seq)
     per = t_seq / max(n_seq, 1)
     total = per * n
     rel = [float((res.lower[s["i"]] - s["lower"]) / max(abs(s["lower"]), 1e-9)) for s in seq]
     own = [s["t_within_1pct_of_own"] for s in seq]
     own_mean = float(np.mean(own)) if own and None not in own else None
+    seq_met = all(s["met"] for s in seq)
     return dict(task=name, variants=n, steps=args.steps, rounds=int(np.max(res.rounds)),
                 rounds_per_variant=res.rounds.tolist(),
-                trials=cfg.trials, depth=cfg.depth, precision=args.precision,
+                trials=shown.trials, depth=shown.depth, batch_defaults=not given,
+                precision=args.precision,
+                batch_met=int(met.sum()), batch_all_met=bool(met.all()),
+                sequential_all_met=seq_met,
+                # like for like: both sides stopped at the precision (none at its budget)
+                like_for_like=bool(met.all()) and seq_met,
                 point_cap=args.point_cap, vector_cap=args.vector_cap,
                 batch_s=round(t_batch, 2), batch_setup_s=round(res.setup_s, 2),
                 batch_compile_s=round(res.compile_s, 2),
@@ -153,8 +171,10 @@ def main(argv=None) -> int:
     ap.add_argument("--variants", type=int, default=0, help="0: 256 for vpr, 64 for rocksample")
     ap.add_argument("--steps", type=int, default=16, help="most rounds of the batch")
     ap.add_argument("--sequential", type=int, default=8)
-    ap.add_argument("--trials", type=int, default=4, help="trials per step and variant")
-    ap.add_argument("--depth", type=int, default=32, help="trial depth (both tasks end early)")
+    ap.add_argument("--trials", type=int, default=None,
+                    help="trials per round and variant (default: solve_batch's)")
+    ap.add_argument("--depth", type=int, default=None,
+                    help="trial depth (default: solve_batch's, from the discount)")
     ap.add_argument("--vectors", type=int, default=0,
                     help="vector capacity (points: 2x); 0: solve_batch's default")
     ap.add_argument("--point-cap", type=int, default=None,
@@ -189,18 +209,26 @@ def main(argv=None) -> int:
     (args.out / "bench_batch.json").write_text(json.dumps(dict(meta=meta, rows=rows), indent=1, default=float))
     md = [f"device: {device}; cpus {meta['cpus']}; load average at the end {meta['load'][0]:.1f}; "
           f"{meta['date']}", "",
-          "| task | variants | rounds | solve_batch s (setup, compile) | solve() measured (n, s) | "
-          "solve() s per variant | one after another, all variants s | ratio | lower within 1% "
-          "(or above) | worst rel. shortfall / excess | upper >= lower | gap mean / max | solve() s to "
-          "1% of its final lower (mean) | ratio at that point |",
-          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+          "| task | variants | trials x depth | rounds (max, median) | solve_batch s (setup, "
+          "compile) | batch variants at the precision | solve() measured (n, s; all at the "
+          "precision) | solve() s per variant | one after another, all variants s | ratio | "
+          "like for like | lower within 1% (or above) | worst rel. shortfall / excess | upper >= "
+          "lower | gap mean / max | solve() s to 1% of its final lower (mean) | ratio at that "
+          "point |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         ext = " (extrapolated)" if r["extrapolated"] else ""
-        md.append(f"| {r['task']} | {r['variants']} | {r['rounds']} | {r['batch_s']} "
+        depth = r["depth"] or "discount"
+        md.append(f"| {r['task']} | {r['variants']} | {r['trials']} x {depth}"
+                  f"{' (defaults)' if r['batch_defaults'] else ''} | {r['rounds']}, "
+                  f"{int(np.median(r['rounds_per_variant']))} | {r['batch_s']} "
                   f"({r['batch_setup_s']}, {r['batch_compile_s']}) | "
-                  f"{r['sequential_measured']}, {r['sequential_s_measured']} | "
+                  f"{r['batch_met']} of {r['variants']} | "
+                  f"{r['sequential_measured']}, {r['sequential_s_measured']}; "
+                  f"{r['sequential_all_met']} | "
                   f"{r['sequential_s_per_variant']} | {r['sequential_s_all']}{ext} | "
-                  f"{r['ratio']}x | {r['within_1pct_or_above']} of {r['sequential_measured']} | "
+                  f"{r['ratio']}x | {r['like_for_like']} | "
+                  f"{r['within_1pct_or_above']} of {r['sequential_measured']} | "
                   f"{r['worst_rel_lower_shortfall']} / {r['worst_rel_lower_excess']} | "
                   f"{r['upper_ge_lower']} | {r['gap_mean']:.3g} / {r['gap_max']:.3g} | "
                   f"{r['sequential_s_per_variant_to_1pct_of_own']} | {r['ratio_at_1pct_of_own']}x |")
