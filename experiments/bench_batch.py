@@ -1,8 +1,8 @@
 """solve_batch on many variants of one task against `solve` run on them one after another.
 
     python -m experiments.bench_batch --out DIR [--task vpr|rocksample|both] [--variants 256]
-        [--steps 16] [--sequential 8] [--seq-timeout 30] [--cache-dir DIR]
-        [--point-cap P] [--vector-cap V]
+        [--grid-stride 1] [--steps 16] [--sequential 8] [--seq-timeout 30] [--cache-dir DIR]
+        [--trials B] [--depth T] [--point-cap P] [--vector-cap V]
 
 Tasks:
   vpr         paper 1's task (avr.vpr.task.build_momdp, refine 2: X = 18, Y = 4 route classes,
@@ -14,8 +14,10 @@ For each task: one `solve_batch` call on all variants (setup and compilation inc
 reported apart), then `solve(variant, timeout=--seq-timeout)` with the same precision target on
 `--sequential` variants evenly spaced over the list (all of them when it is >= --variants) one
 after another in the same process. Reports, per task, the batch time, the measured sequential
-time per variant and the sequential total for all variants (extrapolated from the measured mean,
-and labelled so, when fewer were measured), the ratio, and for the variants solved both ways the
+time per variant and the sequential total for all variants (when fewer were measured: the
+measured total plus, for each variant not measured, the mean of the measured solves that
+compiled nothing, labelled "extrapolated"), the ratio, whether every variant met the precision
+on each side (the ratio is like for like only then), and for the variants solved both ways the
 relative lower-bound difference (batch - solve) / |solve| (worst shortfall, worst excess, count
 within 1%). Writes DIR/bench_batch.{json,md}. --cache-dir: JAX's persistent compilation cache
 (default .cache/jax; give a fresh directory for a cold run in which both sides compile).
@@ -41,7 +43,10 @@ def _log(msg: str) -> None:
     print(f"[bench_batch {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
-def vpr_variants(n: int, seed: int = 0):
+def vpr_variants(n: int, seed: int = 0, stride: int = 1):
+    """The first n variants of the grid image cost C_b (8) x move cost C_l (8) x discount (4),
+    with every `stride`-th C_b and C_l (stride 2: 4 x 4 x 4 = 64 variants spread over the
+    whole grid, not the 64 with the two cheapest images)."""
     from avr.vpr.task import Costs, Grid, build_momdp
     grid = Grid(route_length=225, refine=2)
     rng = np.random.default_rng(seed)
@@ -57,7 +62,7 @@ def vpr_variants(n: int, seed: int = 0):
     grid_c = np.linspace(1.0, 10.0, 8)
     grid_l = np.linspace(5.0, 30.0, 8)
     grid_g = [0.9, 0.93, 0.95, 0.97]
-    combos = list(itertools.product(grid_c, grid_l, grid_g))[:n]
+    combos = list(itertools.product(grid_c[::stride], grid_l[::stride], grid_g))[:n]
     models = [build_momdp(grid, obs, Costs(image_cost=float(cb), move_cost=float(cl)), float(gm))
               for cb, cl, gm in combos]
     return models, [dict(image_cost=float(cb), move_cost=float(cl), discount=gm)
@@ -84,6 +89,7 @@ def run_task(name, models, params, args):
     from avr.pomdp import solve_batch
     from avr.pomdp.solver import SolverConfig, solve
     from avr.pomdp.solver.batch import BATCH_CONFIG
+    from avr.pomdp.solver.config import trial_depth
     # --trials / --depth left out: solve_batch's own default config (config=None)
     given = {k: v for k, v in (("trials", args.trials), ("depth", args.depth)) if v is not None}
     cfg = dataclasses.replace(BATCH_CONFIG, **given) if given else None
@@ -111,7 +117,9 @@ def run_task(name, models, params, args):
     order = sorted(set(np.linspace(0, n - 1, k).round().astype(int).tolist())) if k else []
     seq = []
     t_seq = 0.0
+    compiled = set()     # solve compiles one round program per resolved trial depth
     for i in order:
+        depth = trial_depth(SolverConfig(), float(np.asarray(models[i].discount)))
         r = solve(models[i], timeout=args.seq_timeout, precision=args.precision)
         t_seq += r.time_s
         # When solve's own lower bound first came within 1% of its final value, and when it
@@ -121,14 +129,20 @@ def run_task(name, models, params, args):
         seq.append(dict(i=i, lower=r.lower, upper=r.upper, time_s=r.time_s,
                         rounds=len(r.history) - 1,
                         met=bool(r.upper - r.lower <= args.precision * (1 + 1e-6)),
+                        compiled=depth not in compiled,
                         t_within_1pct_of_own=first(lambda v: v >= r.lower - 0.01 * abs(r.lower)),
                         t_to_batch_lower=first(lambda v: v >= res.lower[i] - 1e-6 * abs(res.lower[i]))))
         _log(f"{name}: solve #{i} {r.time_s:.1f} s, {len(r.history) - 1} rounds  "
              f"{r.lower:.4f} / {r.upper:.4f}   batch {res.lower[i]:.4f} / {res.upper[i]:.4f}, "
              f"{int(res.rounds[i])} rounds")
+        compiled.add(depth)
     n_seq = len(seq)
     per = t_seq / max(n_seq, 1)
-    total = per * n
+    # The variants not measured are extrapolated from the measured solves that compiled nothing
+    # (the first solve at each trial depth compiles its round; one after another, all variants
+    # would compile each program once, not once per variant).
+    warm = [s["time_s"] for s in seq if not s["compiled"]] or [s["time_s"] for s in seq]
+    total = t_seq + (float(np.mean(warm)) if warm else 0.0) * (n - n_seq)
     rel = [float((res.lower[s["i"]] - s["lower"]) / max(abs(s["lower"]), 1e-9)) for s in seq]
     own = [s["t_within_1pct_of_own"] for s in seq]
     own_mean = float(np.mean(own)) if own and None not in own else None
@@ -143,7 +157,7 @@ def run_task(name, models, params, args):
                 like_for_like=bool(met.all()) and seq_met,
                 point_cap=args.point_cap, vector_cap=args.vector_cap,
                 batch_s=round(t_batch, 2), batch_setup_s=round(res.setup_s, 2),
-                batch_compile_s=round(res.compile_s, 2),
+                batch_compile_s=round(res.compile_s, 2), batch_export_s=round(res.export_s, 2),
                 sequential_measured=n_seq, sequential_indices=order,
                 sequential_s_measured=round(t_seq, 2), sequential_s_per_variant=round(per, 2),
                 sequential_s_all=round(total, 1), extrapolated=n_seq < n,
@@ -169,6 +183,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--task", choices=["vpr", "rocksample", "both"], default="both")
     ap.add_argument("--variants", type=int, default=0, help="0: 256 for vpr, 64 for rocksample")
+    ap.add_argument("--grid-stride", type=int, default=1,
+                    help="vpr: every k-th image and move cost of the 8 x 8 grid (2: 64 variants)")
     ap.add_argument("--steps", type=int, default=16, help="most rounds of the batch")
     ap.add_argument("--sequential", type=int, default=8)
     ap.add_argument("--trials", type=int, default=None,
@@ -199,7 +215,8 @@ def main(argv=None) -> int:
     tasks = ["vpr", "rocksample"] if args.task == "both" else [args.task]
     for t in tasks:
         n = args.variants or (256 if t == "vpr" else 64)
-        models, params = vpr_variants(n) if t == "vpr" else rocksample_variants(n)
+        models, params = (vpr_variants(n, stride=args.grid_stride) if t == "vpr"
+                          else rocksample_variants(n))
         rows.append(run_task(t, models, params, args))
     meta = dict(device=device, load=os.getloadavg(), cpus=sorted(os.sched_getaffinity(0)),
                 date=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),

@@ -64,6 +64,7 @@ class BatchResult:
     rounds: np.ndarray = None  # [M] rounds each variant ran (< steps once its gap closed)
     setup_s: float = 0.0  # of time_s: reduction, index tables, blind / FIB bounds
     compile_s: float = 0.0  # of time_s: tracing and compiling the in-graph loop (0 when reused)
+    export_s: float = 0.0   # of time_s: the host export of every variant's vectors (`export`)
 
 
 # solve_batch's config when none is given: `SolverConfig()` with 32 trials per round (not 8).
@@ -517,6 +518,7 @@ def solve_batch(models: Sequence, config: Optional[SolverConfig] = None, key=Non
                                                   vector_cap=vector_cap).compile()
         t_compile = time.perf_counter() - t_c
         states, lower, upper, rounds = jax.block_until_ready(exe(*args))
+    t_export = time.perf_counter()
     host = jax.device_get(states)
     pm_host = jax.device_get(pm)
     alphas = []
@@ -531,7 +533,8 @@ def solve_batch(models: Sequence, config: Optional[SolverConfig] = None, key=Non
                        upper=np.asarray(upper, np.float64), time_s=time.perf_counter() - t0,
                        steps=max_steps, prepared=pm, state=states,
                        rounds=np.asarray(rounds, np.int64),
-                       setup_s=t_setup, compile_s=t_compile)
+                       setup_s=t_setup, compile_s=t_compile,
+                       export_s=time.perf_counter() - t_export)
 
 
 # Compiled in-graph loops by (argument shapes, config, capacity, sharding): a second call on a
