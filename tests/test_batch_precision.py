@@ -81,3 +81,37 @@ def test_bounds_do_not_depend_on_batch_position_or_key():
     gap = 1e-3                                                            # solve_batch's precision
     assert abs(other.lower[0] - first.lower[0]) <= gap + 1e-6
     assert abs(other.upper[0] - first.upper[0]) <= gap + 1e-6
+
+
+# bench_batch's VPR variants 0, 109 and 255 (image cost 1 / 3.57 / 10, move cost 5 / 22.9 / 30,
+# discount 0.9 / 0.93 / 0.97) and the rounds of 8 trials `solve` needs to reach gap 0.5 on each
+# with its defaults (measured 26 Dec on this CPU: 173, 164 and 74 rounds, 592-1384 trials).
+VPR_VARIANTS = (0, 109, 255)
+VPR_GAP = 0.5
+# 64 rounds of solve_batch's 32 trials are 2,048 trials, more than `solve` needs on any of the
+# three: the batch has to be no less effective per trial, not more. (At 64 rounds the old
+# defaults, 8 trials and buffers for four rounds, ended at gaps up to ~2.)
+VPR_ROUNDS = 64
+
+
+@pytest.mark.slow
+def test_vpr_variants_reach_gap_half_within_the_rounds_solve_needs():
+    """Default arguments (config, capacity): every one of three VPR variants of bench_batch
+    reaches gap 0.5 at b0 within VPR_ROUNDS rounds, with valid bounds (lower <= upper, and
+    the lower bound is the exported vectors' value at b0). Before issue 18's fix the batch's
+    buffers for a long budget held four rounds of insertions, compaction cut every owner to a
+    few dozen points, and the upper bound stalled (gap 3.66 after 512 rounds on 256 variants)."""
+    from experiments.bench_batch import vpr_variants
+    models, _ = vpr_variants(256)
+    chosen = [models[i] for i in VPR_VARIANTS]
+    res = solve_batch(chosen, steps=VPR_ROUNDS, precision=VPR_GAP)
+    gap = res.upper - res.lower
+    assert np.all(gap >= -1e-4), gap
+    assert np.all(gap <= VPR_GAP * (1 + 1e-6)), (gap, res.rounds)
+    assert np.all(res.rounds <= VPR_ROUNDS), res.rounds
+    for m, lo, al in zip(chosen, res.lower, res.alphas):
+        per_x = np.full(len(np.asarray(m.initial_x)), -np.inf)
+        for v, x in zip(np.asarray(al.values), np.asarray(al.x)):
+            per_x[x] = max(per_x[x], float(v @ np.asarray(m.initial_y)[x]))
+        value = float(np.sum(np.asarray(m.initial_x) * np.where(np.isfinite(per_x), per_x, 0.0)))
+        assert value == pytest.approx(lo, abs=1e-3 * max(1.0, abs(lo)))
