@@ -1,8 +1,8 @@
 """solve_batch on many variants of one task against `solve` run on them one after another.
 
     python -m experiments.bench_batch --out DIR [--task vpr|rocksample|both] [--variants 256]
-        [--steps 16] [--sequential 8] [--seq-timeout 30] [--cache-dir DIR]
-        [--point-cap P] [--vector-cap V]
+        [--grid-stride 1] [--steps 16] [--sequential 8] [--seq-timeout 30] [--cache-dir DIR]
+        [--trials B] [--depth T] [--point-cap P] [--vector-cap V]
 
 Tasks:
   vpr         paper 1's task (avr.vpr.task.build_momdp, refine 2: X = 18, Y = 4 route classes,
@@ -14,8 +14,10 @@ For each task: one `solve_batch` call on all variants (setup and compilation inc
 reported apart), then `solve(variant, timeout=--seq-timeout)` with the same precision target on
 `--sequential` variants evenly spaced over the list (all of them when it is >= --variants) one
 after another in the same process. Reports, per task, the batch time, the measured sequential
-time per variant and the sequential total for all variants (extrapolated from the measured mean,
-and labelled so, when fewer were measured), the ratio, and for the variants solved both ways the
+time per variant and the sequential total for all variants (when fewer were measured: the
+measured total plus, for each variant not measured, the mean of the measured solves that
+compiled nothing, labelled "extrapolated"), the ratio, whether every variant met the precision
+on each side (the ratio is like for like only then), and for the variants solved both ways the
 relative lower-bound difference (batch - solve) / |solve| (worst shortfall, worst excess, count
 within 1%). Writes DIR/bench_batch.{json,md}. --cache-dir: JAX's persistent compilation cache
 (default .cache/jax; give a fresh directory for a cold run in which both sides compile).
@@ -23,6 +25,7 @@ within 1%). Writes DIR/bench_batch.{json,md}. --cache-dir: JAX's persistent comp
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import json
 import sys
@@ -40,7 +43,10 @@ def _log(msg: str) -> None:
     print(f"[bench_batch {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
-def vpr_variants(n: int, seed: int = 0):
+def vpr_variants(n: int, seed: int = 0, stride: int = 1):
+    """The first n variants of the grid image cost C_b (8) x move cost C_l (8) x discount (4),
+    with every `stride`-th C_b and C_l (stride 2: 4 x 4 x 4 = 64 variants spread over the
+    whole grid, not the 64 with the two cheapest images)."""
     from avr.vpr.task import Costs, Grid, build_momdp
     grid = Grid(route_length=225, refine=2)
     rng = np.random.default_rng(seed)
@@ -56,7 +62,7 @@ def vpr_variants(n: int, seed: int = 0):
     grid_c = np.linspace(1.0, 10.0, 8)
     grid_l = np.linspace(5.0, 30.0, 8)
     grid_g = [0.9, 0.93, 0.95, 0.97]
-    combos = list(itertools.product(grid_c, grid_l, grid_g))[:n]
+    combos = list(itertools.product(grid_c[::stride], grid_l[::stride], grid_g))[:n]
     models = [build_momdp(grid, obs, Costs(image_cost=float(cb), move_cost=float(cl)), float(gm))
               for cb, cl, gm in combos]
     return models, [dict(image_cost=float(cb), move_cost=float(cl), discount=gm)
@@ -82,10 +88,16 @@ def rocksample_variants(n: int):
 def run_task(name, models, params, args):
     from avr.pomdp import solve_batch
     from avr.pomdp.solver import SolverConfig, solve
-    cfg = SolverConfig(trials=args.trials, depth=args.depth)
+    from avr.pomdp.solver.batch import BATCH_CONFIG
+    from avr.pomdp.solver.config import trial_depth
+    # --trials / --depth left out: solve_batch's own default config (config=None)
+    given = {k: v for k, v in (("trials", args.trials), ("depth", args.depth)) if v is not None}
+    cfg = dataclasses.replace(BATCH_CONFIG, **given) if given else None
+    shown = cfg or BATCH_CONFIG
     cap = None if not args.vectors else (args.vectors, 2 * args.vectors)
     _log(f"{name}: solve_batch on {len(models)} variants, at most {args.steps} rounds of "
-         f"{cfg.trials} trials of depth {cfg.depth}, capacity {cap or 'default'}, precision "
+         f"{shown.trials} trials of depth {shown.depth or 'from the discount'}"
+         f"{'' if given else ' (solve_batch defaults)'}, capacity {cap or 'default'}, precision "
          f"{args.precision}, point cap {args.point_cap}, vector cap {args.vector_cap} (None: "
          f"solve_batch's defaults)")
     t0 = time.perf_counter()
@@ -93,15 +105,21 @@ def run_task(name, models, params, args):
                       precision=args.precision, capacity=cap, point_cap=args.point_cap,
                       vector_cap=args.vector_cap)
     t_batch = time.perf_counter() - t0
+    gap = res.upper - res.lower
+    # f32 bounds: a gap within precision (1 + 1e-6) counts as met
+    met = gap <= args.precision * (1 + 1e-6)
     _log(f"{name}: batch {t_batch:.1f} s (setup {res.setup_s:.1f}, compile {res.compile_s:.1f}, "
-         f"{int(np.max(res.rounds))} rounds); gap mean {np.mean(res.upper - res.lower):.4g}, "
-         f"max {np.max(res.upper - res.lower):.4g}")
+         f"{int(np.max(res.rounds))} rounds, median {int(np.median(res.rounds))}); gap mean "
+         f"{np.mean(gap):.4g}, max {np.max(gap):.4g}; {int(met.sum())} of {len(met)} variants "
+         f"at gap <= {args.precision}")
     n = len(models)
     k = min(args.sequential, n)
     order = sorted(set(np.linspace(0, n - 1, k).round().astype(int).tolist())) if k else []
     seq = []
     t_seq = 0.0
+    compiled = set()     # solve compiles one round program per resolved trial depth
     for i in order:
+        depth = trial_depth(SolverConfig(), float(np.asarray(models[i].discount)))
         r = solve(models[i], timeout=args.seq_timeout, precision=args.precision)
         t_seq += r.time_s
         # When solve's own lower bound first came within 1% of its final value, and when it
@@ -110,22 +128,36 @@ def run_task(name, models, params, args):
         first = lambda ok: next((h["time_s"] for h in r.history if ok(h["lower"])), None)
         seq.append(dict(i=i, lower=r.lower, upper=r.upper, time_s=r.time_s,
                         rounds=len(r.history) - 1,
+                        met=bool(r.upper - r.lower <= args.precision * (1 + 1e-6)),
+                        compiled=depth not in compiled,
                         t_within_1pct_of_own=first(lambda v: v >= r.lower - 0.01 * abs(r.lower)),
                         t_to_batch_lower=first(lambda v: v >= res.lower[i] - 1e-6 * abs(res.lower[i]))))
-        _log(f"{name}: solve #{i} {r.time_s:.1f} s  {r.lower:.4f} / {r.upper:.4f}   "
-             f"batch {res.lower[i]:.4f} / {res.upper[i]:.4f}")
+        _log(f"{name}: solve #{i} {r.time_s:.1f} s, {len(r.history) - 1} rounds  "
+             f"{r.lower:.4f} / {r.upper:.4f}   batch {res.lower[i]:.4f} / {res.upper[i]:.4f}, "
+             f"{int(res.rounds[i])} rounds")
+        compiled.add(depth)
     n_seq = len(seq)
     per = t_seq / max(n_seq, 1)
-    total = per * n
+    # The variants not measured are extrapolated from the measured solves that compiled nothing
+    # (the first solve at each trial depth compiles its round; one after another, all variants
+    # would compile each program once, not once per variant).
+    warm = [s["time_s"] for s in seq if not s["compiled"]] or [s["time_s"] for s in seq]
+    total = t_seq + (float(np.mean(warm)) if warm else 0.0) * (n - n_seq)
     rel = [float((res.lower[s["i"]] - s["lower"]) / max(abs(s["lower"]), 1e-9)) for s in seq]
     own = [s["t_within_1pct_of_own"] for s in seq]
     own_mean = float(np.mean(own)) if own and None not in own else None
+    seq_met = all(s["met"] for s in seq)
     return dict(task=name, variants=n, steps=args.steps, rounds=int(np.max(res.rounds)),
                 rounds_per_variant=res.rounds.tolist(),
-                trials=cfg.trials, depth=cfg.depth, precision=args.precision,
+                trials=shown.trials, depth=shown.depth, batch_defaults=not given,
+                precision=args.precision,
+                batch_met=int(met.sum()), batch_all_met=bool(met.all()),
+                sequential_all_met=seq_met,
+                # like for like: both sides stopped at the precision (none at its budget)
+                like_for_like=bool(met.all()) and seq_met,
                 point_cap=args.point_cap, vector_cap=args.vector_cap,
                 batch_s=round(t_batch, 2), batch_setup_s=round(res.setup_s, 2),
-                batch_compile_s=round(res.compile_s, 2),
+                batch_compile_s=round(res.compile_s, 2), batch_export_s=round(res.export_s, 2),
                 sequential_measured=n_seq, sequential_indices=order,
                 sequential_s_measured=round(t_seq, 2), sequential_s_per_variant=round(per, 2),
                 sequential_s_all=round(total, 1), extrapolated=n_seq < n,
@@ -151,10 +183,14 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--task", choices=["vpr", "rocksample", "both"], default="both")
     ap.add_argument("--variants", type=int, default=0, help="0: 256 for vpr, 64 for rocksample")
+    ap.add_argument("--grid-stride", type=int, default=1,
+                    help="vpr: every k-th image and move cost of the 8 x 8 grid (2: 64 variants)")
     ap.add_argument("--steps", type=int, default=16, help="most rounds of the batch")
     ap.add_argument("--sequential", type=int, default=8)
-    ap.add_argument("--trials", type=int, default=4, help="trials per step and variant")
-    ap.add_argument("--depth", type=int, default=32, help="trial depth (both tasks end early)")
+    ap.add_argument("--trials", type=int, default=None,
+                    help="trials per round and variant (default: solve_batch's)")
+    ap.add_argument("--depth", type=int, default=None,
+                    help="trial depth (default: solve_batch's, from the discount)")
     ap.add_argument("--vectors", type=int, default=0,
                     help="vector capacity (points: 2x); 0: solve_batch's default")
     ap.add_argument("--point-cap", type=int, default=None,
@@ -179,7 +215,8 @@ def main(argv=None) -> int:
     tasks = ["vpr", "rocksample"] if args.task == "both" else [args.task]
     for t in tasks:
         n = args.variants or (256 if t == "vpr" else 64)
-        models, params = vpr_variants(n) if t == "vpr" else rocksample_variants(n)
+        models, params = (vpr_variants(n, stride=args.grid_stride) if t == "vpr"
+                          else rocksample_variants(n))
         rows.append(run_task(t, models, params, args))
     meta = dict(device=device, load=os.getloadavg(), cpus=sorted(os.sched_getaffinity(0)),
                 date=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
@@ -189,18 +226,26 @@ def main(argv=None) -> int:
     (args.out / "bench_batch.json").write_text(json.dumps(dict(meta=meta, rows=rows), indent=1, default=float))
     md = [f"device: {device}; cpus {meta['cpus']}; load average at the end {meta['load'][0]:.1f}; "
           f"{meta['date']}", "",
-          "| task | variants | rounds | solve_batch s (setup, compile) | solve() measured (n, s) | "
-          "solve() s per variant | one after another, all variants s | ratio | lower within 1% "
-          "(or above) | worst rel. shortfall / excess | upper >= lower | gap mean / max | solve() s to "
-          "1% of its final lower (mean) | ratio at that point |",
-          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+          "| task | variants | trials x depth | rounds (max, median) | solve_batch s (setup, "
+          "compile) | batch variants at the precision | solve() measured (n, s; all at the "
+          "precision) | solve() s per variant | one after another, all variants s | ratio | "
+          "like for like | lower within 1% (or above) | worst rel. shortfall / excess | upper >= "
+          "lower | gap mean / max | solve() s to 1% of its final lower (mean) | ratio at that "
+          "point |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         ext = " (extrapolated)" if r["extrapolated"] else ""
-        md.append(f"| {r['task']} | {r['variants']} | {r['rounds']} | {r['batch_s']} "
+        depth = r["depth"] or "discount"
+        md.append(f"| {r['task']} | {r['variants']} | {r['trials']} x {depth}"
+                  f"{' (defaults)' if r['batch_defaults'] else ''} | {r['rounds']}, "
+                  f"{int(np.median(r['rounds_per_variant']))} | {r['batch_s']} "
                   f"({r['batch_setup_s']}, {r['batch_compile_s']}) | "
-                  f"{r['sequential_measured']}, {r['sequential_s_measured']} | "
+                  f"{r['batch_met']} of {r['variants']} | "
+                  f"{r['sequential_measured']}, {r['sequential_s_measured']}; "
+                  f"{r['sequential_all_met']} | "
                   f"{r['sequential_s_per_variant']} | {r['sequential_s_all']}{ext} | "
-                  f"{r['ratio']}x | {r['within_1pct_or_above']} of {r['sequential_measured']} | "
+                  f"{r['ratio']}x | {r['like_for_like']} | "
+                  f"{r['within_1pct_or_above']} of {r['sequential_measured']} | "
                   f"{r['worst_rel_lower_shortfall']} / {r['worst_rel_lower_excess']} | "
                   f"{r['upper_ge_lower']} | {r['gap_mean']:.3g} / {r['gap_max']:.3g} | "
                   f"{r['sequential_s_per_variant_to_1pct_of_own']} | {r['ratio_at_1pct_of_own']}x |")
