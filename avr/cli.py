@@ -190,7 +190,11 @@ def _compile_cache() -> None:
     except OSError:
         return                                 # read-only home: just compile every time
     jax.config.update("jax_compilation_cache_dir", where)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    # every program, however quick to compile: a warm solve of a small model loads ~15 small
+    # ones (bounds, bounds at b0) that the 1-s default recompiled each time
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    from avr.pomdp.solver.aot import set_export_cache
+    set_export_cache(Path(where) / "avr-exported")    # the round, traced once (solver/aot.py)
 
 
 def _solve(path: Path, timeout: float, precision: float, seed: int, policy_out, quiet=False):

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from avr.pomdp.model import (MOMDP, POMDP, ROW_SUM_TOL, AlphaVectors, ModelError, as_momdp,
+from avr.pomdp.model import (MOMDP, POMDP, ROW_SUM_TOL, AlphaVectors, ModelError, as_momdp, put,
                              check_fields, is_concrete, unstack)
 
 Array = jax.Array
@@ -232,20 +232,20 @@ def prepare(model, pattern=None, *, max_discount: Optional[float] = None) -> Pre
     tier_owner, tier_rows = _owner_tiers(live_j, (prob_live > 0).any(axis=(2, 3)).transpose(1, 0, 2),
                                          succ) if not dense else ((), ())
     return Prepared(
-        next_x=jnp.asarray(nx, jnp.int32), next_y=jnp.asarray(ny, jnp.int32),
-        next_prob=jnp.asarray(p), prob_obs=jnp.asarray(prob_obs, jnp.float32),
-        reward=jnp.asarray(m.reward, jnp.float32), branch=jnp.asarray(branch),
-        succ=jnp.asarray(succ), group=jnp.asarray(group),
-        initial_x=jnp.asarray(m.initial_x, jnp.float32),
-        initial_y=jnp.asarray(m.initial_y, jnp.float32), dense_t=jnp.asarray(dense_t),
-        dense_o=jnp.asarray(dense_o), live_x=jnp.asarray(live_x), live_j=jnp.asarray(live_j),
-        prob_live=jnp.asarray(prob_live), discount=jnp.asarray(gamma, jnp.float32),
+        next_x=put(nx, jnp.int32), next_y=put(ny, jnp.int32),
+        next_prob=put(p), prob_obs=put(prob_obs, jnp.float32),
+        reward=put(m.reward, jnp.float32), branch=put(branch),
+        succ=put(succ), group=put(group),
+        initial_x=put(m.initial_x, jnp.float32),
+        initial_y=put(m.initial_y, jnp.float32), dense_t=put(dense_t),
+        dense_o=put(dense_o), live_x=put(live_x), live_j=put(live_j),
+        prob_live=put(prob_live), discount=put(gamma, jnp.float32),
         num_groups=num_groups, singleton_groups=singleton, dense=dense,
-        tier_owner=tuple(jnp.asarray(t) for t in tier_owner),
-        tier_rows=tuple(jnp.asarray(t) for t in tier_rows), rows_x=jnp.asarray(rows_x),
-        rows_p=jnp.asarray(rows_p), pl_rows=jnp.asarray(pl_rows), static_a=static_a,
-        other_a=other_a, observation=jnp.asarray(obs), live_o=jnp.asarray(live_o),
-        pattern_prob=jnp.asarray(p_pat > 0), pattern_obs=jnp.asarray(obs_pat > 0),
+        tier_owner=tuple(put(t) for t in tier_owner),
+        tier_rows=tuple(put(t) for t in tier_rows), rows_x=put(rows_x),
+        rows_p=put(rows_p), pl_rows=put(pl_rows), static_a=static_a,
+        other_a=other_a, observation=put(obs), live_o=put(live_o),
+        pattern_prob=put(p_pat > 0), pattern_obs=put(obs_pat > 0),
         max_discount=max_discount)
 
 

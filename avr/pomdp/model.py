@@ -36,6 +36,18 @@ Array = jax.Array
 ROW_SUM_TOL = 1e-3
 
 
+def put(value, dtype=None) -> jax.Array:
+    """`jnp.asarray(value, dtype)` without a compile for host values: NumPy arrays and Python
+    scalars go to the device by `jax.device_put` (in this JAX `jnp.asarray` of a host array
+    compiles a small `stage` program for every new shape, 10-50 ms each: 70-odd of them were
+    a third of a warm `avr solve` of paper 1's task). Device arrays and tracers go through
+    `jnp.asarray` as before (inside jit nothing is compiled apart)."""
+    if isinstance(value, jax.Array):
+        return jnp.asarray(value, dtype)
+    host = np.asarray(value, dtype)
+    return jax.device_put(host.astype(jax.dtypes.canonicalize_dtype(host.dtype), copy=False))
+
+
 class ModelError(ValueError):
     """A model is malformed: the message names the array, action and state.
 
@@ -291,13 +303,13 @@ def make_momdp(next_x, next_y, next_prob, observation, reward, initial_x, initia
     observation = np.where(obs_sum[..., None] > 0, _renormalise(observation, -1), observation)
     # Validated in float64 above; the model itself holds float32 / int32 device arrays.
     return MOMDP(
-        next_x=jnp.asarray(next_x, jnp.int32), next_y=jnp.asarray(next_y, jnp.int32),
-        next_prob=jnp.asarray(next_prob, jnp.float32),
-        observation=jnp.asarray(observation, jnp.float32),
-        reward=jnp.asarray(reward, jnp.float32),
-        initial_x=jnp.asarray(initial_x / initial_x.sum(), jnp.float32),
-        initial_y=jnp.asarray(_renormalise(initial_y, -1), jnp.float32),
-        discount=jnp.asarray(float(discount), jnp.float32),
+        next_x=put(next_x, jnp.int32), next_y=put(next_y, jnp.int32),
+        next_prob=put(next_prob, jnp.float32),
+        observation=put(observation, jnp.float32),
+        reward=put(reward, jnp.float32),
+        initial_x=put(initial_x / initial_x.sum(), jnp.float32),
+        initial_y=put(_renormalise(initial_y, -1), jnp.float32),
+        discount=put(float(discount), jnp.float32),
         action_names=tuple(action_names), observation_names=tuple(observation_names),
         x_names=tuple(x_names), y_names=tuple(y_names))
 

@@ -20,6 +20,7 @@ import numpy as np
 
 from avr.pomdp.bounds import Prepared, prepare
 from avr.pomdp.model import AlphaVectors, MOMDP
+from avr.pomdp.solver.aot import compile_program
 from avr.pomdp.solver.config import SolverConfig, resolve, signature
 from avr.pomdp.solver.prune import export, newest_points, prune_points, prune_vectors
 from avr.pomdp.solver.reduce import reduce_model, root_starts, to_flat_vectors
@@ -100,7 +101,7 @@ def _solve(model, config: SolverConfig, key, timeout, precision, progress,
     per_round = config.trials * config.depth
     history = []
     # The bounds at b0 need one more compilation: past the deadline, the trivial bounds.
-    first = before_deadline(grace_until, lambda: jax.device_get(_bounds_jit(pm, st, config=config)))
+    first = before_deadline(grace_until, lambda: jax.device_get(_bounds_of(pm, st, config)))
     if first is None:
         r = np.asarray(pm.reward)
         gamma = float(np.asarray(pm.discount))
@@ -144,7 +145,8 @@ def _solve(model, config: SolverConfig, key, timeout, precision, progress,
                 def compile_round(sig=sig, st=st, sub=sub):
                     # Stored when it finishes, even past the deadline (in the background), so
                     # that the next solve of this shape and config does not compile again.
-                    exe = _step_jit.lower(pm, st, sub, config=config).compile()
+                    exe = compile_program("step", step, (pm, st, sub), static=dict(config=config),
+                                          donate=(1,))
                     _COMPILED[sig] = exe
                     return exe
                 if before_deadline(grace_until if not round_times else deadline, compile_round) is None:
@@ -157,7 +159,7 @@ def _solve(model, config: SolverConfig, key, timeout, precision, progress,
         t_round = time.perf_counter()
         limit = int(st.depth_limit)
         if not round_times:   # the first round's cost is unknown: run it on a copy, with a deadline
-            fresh = jax.tree_util.tree_map(jnp.copy, st)
+            fresh = _copy_jit(st)
             until = deadline + 0.05 * timeout if time.perf_counter() < deadline else grace_until
             out = before_deadline(until, lambda: jax.block_until_ready(compiled[shapes](pm, fresh, sub)))
             if out is None:
@@ -165,7 +167,7 @@ def _solve(model, config: SolverConfig, key, timeout, precision, progress,
             st, info = out
         else:
             st, info = compiled[shapes](pm, st, sub)
-        lower, upper = (float(v) for v in _bounds_jit(pm, st, config=config))
+        lower, upper = (float(v) for v in _bounds_of(pm, st, config))
         round_times.append(time.perf_counter() - t_round)
         round_growth = 2.0 if int(info.depth) >= limit and limit < config.depth else 1.0
 
@@ -208,9 +210,24 @@ def _trivial_result(model, start: float) -> SolveResult:
                        num_alpha=alphas.num_vectors, history=[rec])
 
 
+def _bounds_of(pm: Prepared, st: SolverState, config: SolverConfig):
+    """bounds_at_start(pm, st, config=config), compiled once per shape (`compile_program`: an
+    exported program where the CLI keeps one)."""
+    sig = signature(pm, st, config)
+    if sig not in _BOUNDS:
+        _BOUNDS[sig] = compile_program("bounds_at_start", bounds_at_start, (pm, st),
+                                       static=dict(config=config))
+    return _BOUNDS[sig](pm, st)
+
+
+# One program copies the whole state (tree_map(jnp.copy) compiled one per leaf shape).
+_copy_jit = jax.jit(lambda tree: jax.tree_util.tree_map(jnp.copy, tree))
+
+
 # Rounds compiled ahead of time, by (config, structure and shapes of the arguments): a second
 # solve of a same-shape model with the same config compiles nothing.
 _COMPILED = program_cache()
+_BOUNDS = program_cache()     # bounds_at_start by signature (`_bounds_of`)
 
 
 def _ensure_room(pm: Prepared, st: SolverState, config: SolverConfig, per_round: int,

@@ -19,6 +19,7 @@ import numpy as np
 from flax import struct
 
 from avr.pomdp.bounds import BOUND_MAX_ITERS, Prepared, bound_iterations, bound_start
+from avr.pomdp.model import is_concrete, put
 from avr.pomdp.solver.config import SolverConfig, trial_depth
 
 Array = jax.Array
@@ -235,6 +236,13 @@ def improve_tol(config: SolverConfig, prepared: Prepared) -> Array:
     0.999 the full scale 1000 (R_max - R_min) made every backup along a long path look like no
     improvement, and the lower bound stalled."""
     r = prepared.reward
+    if is_concrete(r) and is_concrete(prepared.discount):
+        # the same float32 arithmetic in NumPy: nothing to compile on the host path
+        r, gamma = np.asarray(r, np.float32), np.float32(np.asarray(prepared.discount))
+        horizon = np.minimum(np.float32(1.0) / (np.float32(1.0) - gamma),
+                             np.float32(config.tol_horizon))
+        return put(np.float32(config.improve_rtol) * (r.max() - r.min() + np.float32(1e-6))
+                   * horizon, np.float32)
     horizon = jnp.minimum(1.0 / (1.0 - prepared.discount), config.tol_horizon)
     return (config.improve_rtol * (jnp.max(r) - jnp.min(r) + 1e-6) * horizon).astype(jnp.float32)
 
@@ -243,7 +251,7 @@ NO_DEPTH_LIMIT = 1 << 30
 
 
 def first_depth(config: SolverConfig) -> Array:
-    return jnp.asarray(config.first_depth or NO_DEPTH_LIMIT, jnp.int32)
+    return put(config.first_depth or NO_DEPTH_LIMIT, np.int32)
 
 
 def init(prepared: Prepared, config: SolverConfig = SolverConfig(), *, blind=None, corner=None,
@@ -314,7 +322,7 @@ def host_init(pm: Prepared, config: SolverConfig, blind: np.ndarray, corner: np.
     vec = (np.asarray(vals, np.float32), np.asarray(pm.initial_y)[owners].astype(np.float32),
            np.asarray(acts, np.int32), owners, kids)
     pts = (np.zeros((0, y_n), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int32))
-    j = jnp.asarray
+    j = put
     template = SolverState(
         **{f.name: None for f in dataclasses.fields(SolverState)}).replace(
         corner=j(corner.astype(np.float32)), start_x=j(np.asarray(starts.x, np.int32)),
@@ -368,7 +376,7 @@ def with_contents(state: SolverState, vectors, points, capacity) -> SolverState:
     pidx, pcnt = table(po, p_cap)
     pb_full = rows(pb, m_cap, np.float32)
     pc = rows(np.sum(pb * corner[po], -1), m_cap, np.float32)
-    j = jnp.asarray
+    j = put
     return state.replace(
         lower_values=j(rows(lv, n_cap, np.float32)), lower_beliefs=j(rows(lb, n_cap, np.float32)),
         lower_action=j(rows(la, n_cap, np.int32)), lower_owner=j(rows(lo, n_cap, np.int32)),
