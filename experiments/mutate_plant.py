@@ -1,9 +1,10 @@
-"""Plant mutant i of FILE (issue 23 check of new tests; usage: mutate_plant.py FILE SAMPLE I,J,.. "PYTEST ARGS") (mutate.py's seed-0 draw of --sample N) in /tmp/mutcheck5, run pytest ARGS, restore."""
+"""Plant mutant i of FILE (issue 23 check of new tests; usage: mutate_plant.py FILE SAMPLE I,J,.. "PYTEST ARGS") (mutate.py's seed-0 draw of --sample N) in $MUTCHECK_TREE (default /tmp/mutcheck5), run pytest ARGS, restore."""
 import sys, subprocess, os, shlex
-sys.path.insert(0, "/work/w1/experiments")
+from pathlib import Path
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 import mutate
 from pathlib import Path
-tree = Path("/tmp/mutcheck5")
+tree = Path(os.environ.get("MUTCHECK_TREE", "/tmp/mutcheck5"))
 f, n, idx, args = sys.argv[1], int(sys.argv[2]), [int(s) for s in sys.argv[3].split(",")], sys.argv[4]
 ms = mutate.draw({f: mutate.mutants_of(tree / f, f)}, n, 0)
 src = (tree / f).read_text()

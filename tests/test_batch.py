@@ -223,11 +223,17 @@ def test_budget_that_cannot_fill_needs_no_compaction():
 
 def test_trial_slots_equal_the_unpadded_solve_and_share_one_program():
     """trials = 2 run in a program of 4 trial slots (2 masked off) give the same bounds, rounds
-    and policies as the 2-slot program; a trials = 4 call then reuses that program."""
+    and policies as the 2-slot program; a trials = 4 call then reuses that program.
+    With point_cap 8 (it fires: 14 points of one owner after 9 rounds, 2 * 8 the limit) and
+    compaction on (CAP cannot hold 12 rounds), so `drive`'s room tests must count the active
+    trials, not the slots: counting the slots (batch.py:248's mutant, issue 23) capped the
+    padded program earlier and moved its upper bound by 8e-4."""
     models = pomdp_variants()
     cfg2 = SolverConfig(trials=2, depth=16)
-    plain = solve_batch(models, cfg2, jax.random.key(3), steps=12, capacity=CAP)
-    padded = solve_batch(models, cfg2, jax.random.key(3), steps=12, capacity=CAP, trial_slots=4)
+    plain = solve_batch(models, cfg2, jax.random.key(3), steps=12, capacity=CAP, point_cap=8)
+    padded = solve_batch(models, cfg2, jax.random.key(3), steps=12, capacity=CAP, trial_slots=4,
+                         point_cap=8)
+    assert np.asarray(plain.state.upper_count).max() > 8     # the cap had work to do
     np.testing.assert_array_equal(plain.lower, padded.lower)
     np.testing.assert_array_equal(plain.upper, padded.upper)
     np.testing.assert_array_equal(plain.rounds, padded.rounds)
@@ -236,6 +242,6 @@ def test_trial_slots_equal_the_unpadded_solve_and_share_one_program():
         np.testing.assert_array_equal(np.asarray(a.action), np.asarray(b.action))
     stored = batch._COMPILED.stored
     full = solve_batch(models, SolverConfig(trials=4, depth=16), jax.random.key(3), steps=12,
-                       capacity=CAP, trial_slots=4)
+                       capacity=CAP, trial_slots=4, point_cap=8)
     assert batch._COMPILED.stored == stored and full.compile_s < 0.5   # no new program
     assert np.all(full.lower <= full.upper + 1e-5)

@@ -1,0 +1,163 @@
+"""Tests that kill the survivors of the sampled mutation run of the solver's drivers and
+buffers (avr/pomdp/solver/{batch,state,fixed,insert,setup,config}.py; docs/testing.md,
+"25 Dec (later): batch, state, fixed, insert, setup, config"; issue 23). Each checks a property
+against an independent reference (a NumPy loop, a hand-built case, the unpadded program) on
+inputs that reach the path the mutant changed.
+"""
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+from avr.pomdp.bounds import prepare
+from avr.pomdp.solver import SolverConfig, init, with_contents
+from avr.pomdp.solver import batch
+from avr.pomdp.solver.batch import narrow_vectors
+from test_batch_prune import _index_lists, numpy_narrow
+from test_solver import random_momdp, random_pomdp
+
+CFG = SolverConfig(trials=4, depth=16)
+
+
+def _oldest_point_state():
+    """A random MOMDP (X = 3, Y = 3) state whose owner 0 holds three vectors made at the
+    uniform belief, v0 = 0.5 (best there and at owner 0's start belief), v1 = (-10, 1, -10) and
+    v2 = (-10, -10, 1), and two upper-bound points: first (slot 0) e2, then e1. v2 is best only
+    at the owner's FIRST point."""
+    model = random_momdp(0, x=3, y=3)
+    pm = prepare(model)
+    st = init(pm, CFG, capacity=(64, 64))
+    x = 0
+    lv = np.array([[0.5, 0.5, 0.5], [-10, 1, -10], [-10, -10, 1]], np.float32)
+    vec = (lv, np.full((3, 3), 1 / 3, np.float32), np.zeros(3, np.int32), np.full(3, x, np.int32))
+    pb = np.array([[0, 0, 1], [0, 1, 0]], np.float32)
+    corner = np.asarray(st.corner, np.float64)
+    pv = (np.sum(pb * corner[x], -1) - 0.5).astype(np.float32)
+    pts = (pb, pv, np.full(2, x, np.int32))
+    return pm, with_contents(st, vec, pts, (64, 64)), vec, pts, x
+
+
+@pytest.mark.parametrize("point_window", [2, 8])
+def test_narrow_vectors_counts_the_owners_first_point_as_a_witness(point_window):
+    """batch.py:123 (`p_slot >= 0` -> `>= 1`): the window of an owner's newest points includes
+    its oldest one (slot 0) when it holds no more than the window. Reference: test_batch_prune's
+    NumPy witness rule; the case is built so that the answer depends on that point."""
+    pm, st, vec, pts, x = _oldest_point_state()
+    out = jax.jit(narrow_vectors, static_argnums=(1, 2))(st, 8, point_window)
+    want = numpy_narrow(st, vec, pts, 8, point_window)
+    assert want[x] == [0, 1, 2]                     # v2 kept: best at the first point only
+    without_first = numpy_narrow(st, vec, (pts[0][1:], pts[1][1:], pts[2][1:]), 8, point_window)
+    assert without_first[x] == [0, 1]               # (so the case does reach that point)
+    assert _index_lists(out) == want
+
+
+def test_shard_lays_batched_leaves_over_the_variant_axis_and_replicates_the_rest():
+    """batch.py:382 (`P("variants") if a == 0` -> `a == 1`: every leaf replicated, the
+    sharded solve silently unsharded). On a one-device mesh the layout is still visible: the
+    leaves with variant axis 0 (batch_axes) carry PartitionSpec('variants'), the shared index
+    tables PartitionSpec()."""
+    from jax.sharding import Mesh, PartitionSpec as P
+    from avr.pomdp.bounds import batch_axes, prepare_batch
+    models = [random_pomdp(3, s=3, a=2, o=2), random_pomdp(3, s=3, a=2, o=2)]
+    momdps, _ = batch.reduce_batch(models, CFG)
+    pm = prepare_batch(momdps)
+    axes = batch_axes(pm)
+    mesh = Mesh(np.asarray(jax.devices()[:1]), ("variants",))
+    out = batch._shard(pm, axes, mesh)
+    leaves = jax.tree_util.tree_leaves(out)
+    ax = jax.tree_util.tree_structure(pm).flatten_up_to(axes)
+    assert 0 in ax and None in ax
+    for leaf, a in zip(leaves, ax):
+        assert leaf.sharding.spec == (P("variants") if a == 0 else P()), (a, leaf.sharding)
+    for a, b in zip(jax.tree_util.tree_leaves(pm), leaves):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def _loop_free_dominance(values):
+    """Brute force: i is kept unless some j != i is >= it everywhere and either > somewhere or
+    equal with j < i (ties keep the first)."""
+    n = len(values)
+    out = np.ones(n, bool)
+    for i in range(n):
+        for j in range(n):
+            ge = np.all(values[j] >= values[i])
+            if j != i and ge and (np.any(values[j] > values[i]) or j < i):
+                out[i] = False
+    return out
+
+
+def test_dominance_filter_by_hand_and_against_brute_force():
+    """state.py:288 (`keep[i] = False` removed: no blind vector was ever dropped). By hand: a
+    dominated vector goes, an incomparable pair stays, of two equal vectors the first stays;
+    then 200 random small-integer sets (many ties and dominances) against brute force."""
+    from avr.pomdp.solver.state import dominance_filter
+    v = np.array([[1, 1], [0, 1], [2, 0], [0, 2], [1, 1]], float)
+    assert dominance_filter(v).tolist() == [True, False, True, True, False]
+    rng = np.random.default_rng(0)
+    dropped = 0
+    for _ in range(200):
+        vals = rng.integers(0, 3, size=(rng.integers(1, 7), rng.integers(1, 4))).astype(float)
+        want = _loop_free_dominance(vals)
+        assert dominance_filter(vals).tolist() == want.tolist(), vals
+        dropped += int((~want).sum())
+    assert dropped > 100
+
+
+def test_host_init_equals_init_and_blind_children_repeat_the_action_at_the_next_owner():
+    """state.py:308 (`np.cumsum(rows) - 1` -> `- 0`: host_init's blind children one row off).
+    `host_init` (what `solve` starts from) must give `init`'s state leaf for leaf, on a MOMDP
+    (X = 3) with a dominated blind action at some owner so that rows are dropped; and by the
+    definition of the blind vectors, each child of vector (a, x) on live row l is the vector of
+    action a (or one that dominates it) owned by live_x[x, a, l]."""
+    from avr.pomdp.bounds import BOUND_MAX_ITERS, bound_iterations, bound_start
+    from avr.pomdp.solver.state import default_starts, host_init
+    model = random_momdp(2, x=3, y=2, a=3)
+    pm = prepare(model)
+    blind = np.array(bound_iterations(pm, bound_start(pm, "blind"), BOUND_MAX_ITERS,
+                                       kind="blind")[0])
+    blind[2, 1] = blind[0, 1] - 1.0                 # action 2 dominated at owner 1
+    corner = np.asarray(bound_iterations(pm, bound_start(pm, "qmdp"), BOUND_MAX_ITERS,
+                                         kind="qmdp")[0].max(0))
+    starts, cap = default_starts(pm), (64, 64)
+    ref = init(pm, CFG, blind=blind, corner=corner, starts=starts, capacity=cap, precision=1e-3)
+    got = host_init(pm, CFG, blind, corner, starts, cap, 1e-3)
+    n = int(got.num_lower)
+    assert n == int(ref.num_lower) < 9
+    for f in ("lower_values", "lower_action", "lower_owner", "lower_children", "lower_index",
+              "lower_count", "upper_count", "num_upper", "corner", "start_x"):
+        np.testing.assert_allclose(np.asarray(getattr(got, f)), np.asarray(getattr(ref, f)),
+                                   err_msg=f)
+    kids = np.asarray(got.lower_children)[:n]
+    act, own = np.asarray(got.lower_action)[:n], np.asarray(got.lower_owner)[:n]
+    vals = np.asarray(got.lower_values)[:n]
+    live_x = np.asarray(pm.live_x)
+    hits = 0
+    for i in range(n):
+        for l, c in enumerate(kids[i]):
+            if c < 0:
+                continue
+            hits += 1
+            assert own[c] == live_x[own[i], act[i], l]
+            assert act[c] == act[i] or np.all(vals[c] >= blind[act[i], own[c]] - 1e-6)
+    assert hits > 0
+
+
+def test_compact_keeps_the_newest_points_of_each_owner_up_to_half_the_buffer_per_owner():
+    """state.py:440 (`u_cap // (2 * X)` -> `// (3 * X)`): with no config cap that binds
+    (owner_point_cap(3) = 4096 here), `compact` keeps each owner's newest u_cap // (2 X) points
+    (64 // 6 = 10), plus those setting the bound at the start nodes. Reference: the host rule
+    `prune.newest_points` on the same points (50 over 3 owners, ~17 each)."""
+    from avr.pomdp.solver import compact
+    from avr.pomdp.solver.prune import newest_points
+    from test_batch_prune import fabricated
+    pm, st, vec, pts = fabricated(0)
+    assert np.bincount(pts[2]).min() > 10
+    out = jax.jit(compact, static_argnums=1)(st, CFG)
+    starts = (np.asarray(st.start_x), np.asarray(st.start_beliefs))
+    pb, pv, po = newest_points(pts, 64 // 6, starts, np.asarray(st.corner))
+    m = int(out.num_upper)
+    assert m == len(pv) < len(pts[1])
+    np.testing.assert_allclose(np.asarray(out.upper_beliefs)[:m], pb, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(out.upper_values)[:m], pv, rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(out.upper_owner)[:m], po)
