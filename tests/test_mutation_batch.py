@@ -105,14 +105,22 @@ def test_dominance_filter_by_hand_and_against_brute_force():
 
 
 def test_host_init_equals_init_and_blind_children_repeat_the_action_at_the_next_owner():
-    """state.py:308 (`np.cumsum(rows) - 1` -> `- 0`: host_init's blind children one row off).
-    `host_init` (what `solve` starts from) must give `init`'s state leaf for leaf, on a MOMDP
-    (X = 3) with a dominated blind action at some owner so that rows are dropped; and by the
+    """state.py:308 (`np.where(kids >= 0, ..., -1)` -> `..., -0)`: host_init's blind vectors
+    gave their unreachable successor rows child 0, a live vector, instead of -1, so the
+    policy's closure kept vector 0 for rows nothing reaches). `host_init` (what `solve` starts
+    from) must give `init`'s state leaf for leaf, on a MOMDP (X = 3) whose action 0 observes
+    nothing (unreachable rows) and with a dominated blind action at one owner (rows dropped,
+    so the packed positions shift); and by the
     definition of the blind vectors, each child of vector (a, x) on live row l is the vector of
     action a (or one that dominates it) owned by live_x[x, a, l]."""
     from avr.pomdp.bounds import BOUND_MAX_ITERS, bound_iterations, bound_start
     from avr.pomdp.solver.state import default_starts, host_init
-    model = random_momdp(2, x=3, y=2, a=3)
+    from avr.pomdp.model import make_momdp
+    m = random_momdp(2, x=3, y=2, a=3)
+    obs = np.array(m.observation)
+    obs[0] = [1.0, 0.0]                             # action 0 observes nothing: half its rows
+    model = make_momdp(m.next_x, m.next_y, m.next_prob, obs, m.reward, m.initial_x,
+                       m.initial_y, m.discount)     # of (x', o) are unreachable (child -1)
     pm = prepare(model)
     blind = np.array(bound_iterations(pm, bound_start(pm, "blind"), BOUND_MAX_ITERS,
                                        kind="blind")[0])
@@ -132,15 +140,16 @@ def test_host_init_equals_init_and_blind_children_repeat_the_action_at_the_next_
     act, own = np.asarray(got.lower_action)[:n], np.asarray(got.lower_owner)[:n]
     vals = np.asarray(got.lower_values)[:n]
     live_x = np.asarray(pm.live_x)
-    hits = 0
+    hits = unreach = 0
     for i in range(n):
         for l, c in enumerate(kids[i]):
             if c < 0:
+                unreach += 1
                 continue
             hits += 1
             assert own[c] == live_x[own[i], act[i], l]
             assert act[c] == act[i] or np.all(vals[c] >= blind[act[i], own[c]] - 1e-6)
-    assert hits > 0
+    assert hits > 0 and unreach > 0
 
 
 def test_compact_keeps_the_newest_points_of_each_owner_up_to_half_the_buffer_per_owner():
@@ -161,3 +170,23 @@ def test_compact_keeps_the_newest_points_of_each_owner_up_to_half_the_buffer_per
     np.testing.assert_allclose(np.asarray(out.upper_beliefs)[:m], pb, rtol=1e-6)
     np.testing.assert_allclose(np.asarray(out.upper_values)[:m], pv, rtol=1e-6)
     np.testing.assert_array_equal(np.asarray(out.upper_owner)[:m], po)
+
+
+def test_fixed_capacity_is_the_least_power_of_two_holding_the_blind_vectors_and_two_rounds():
+    """fixed.py:41 (`a_n * x_n + 2 * per_round` -> `- 2 * per_round`: a large A * X got a
+    buffer too small for its blind vectors plus two rounds). Brute force over a grid, with
+    A * X up to 2000 so that the blind vectors, not the 256 floor, set the size: N is the least
+    power of two >= max(A X + 2 per_round, 4 per_round, 256), U = 2 N."""
+    from avr.pomdp.solver import fixed_capacity
+    big = 0
+    for trials, depth in [(1, 1), (2, 8), (4, 16), (8, 40)]:
+        cfg = SolverConfig(trials=trials, depth=depth)
+        per = trials * depth
+        for a_n, x_n in [(2, 1), (3, 7), (10, 25), (7, 71), (20, 25), (4, 500), (1, 2000)]:
+            need = max(a_n * x_n + 2 * per, 4 * per, 256)
+            n = 1
+            while n < need:
+                n *= 2
+            assert fixed_capacity(cfg, a_n, x_n) == (n, 2 * n), (trials, depth, a_n, x_n)
+            big += a_n * x_n + 2 * per > max(4 * per, 256)
+    assert big >= 8
