@@ -190,3 +190,82 @@ def test_fixed_capacity_is_the_least_power_of_two_holding_the_blind_vectors_and_
             assert fixed_capacity(cfg, a_n, x_n) == (n, 2 * n), (trials, depth, a_n, x_n)
             big += a_n * x_n + 2 * per > max(4 * per, 256)
     assert big >= 8
+
+
+def test_solve_fixed_reports_an_overflow_that_a_later_compaction_cleared(monkeypatch):
+    """fixed.py:80 (`over = over | st.overflow` removed: the flag was read only off the last
+    state, and `compact` clears it). A stand-in for `step` drops an insertion in round 0 only
+    (overflow set while the depth limit is still the first one) and inserts nothing later; the
+    overflow makes round 1 compact (which clears the state's flag), so solve_fixed must still
+    report it after 1, 2 and 3 rounds (and none after 0)."""
+    from avr.pomdp.solver import fixed
+    from avr.pomdp.solver.state import first_depth
+    from avr.problems.classic import tiger
+    pm = prepare(tiger())
+    cfg = fixed.fixed_config(trials=2, depth=4, discount=0.95, y_n=2)
+    first = int(first_depth(cfg))
+
+    def stand_in(p, st, key, config):
+        hit = st.depth_limit == first
+        return st.replace(overflow=st.overflow | hit, depth_limit=st.depth_limit + 1), None
+    monkeypatch.setattr(fixed, "step", stand_in)
+    cap = fixed.fixed_capacity(cfg, 3, 1)
+    run = jax.jit(lambda n: fixed.solve_fixed(pm, jax.random.key(0), cfg, steps=n, capacity=cap,
+                                              bound_iters=50)[3])   # one program, n traced
+    assert [bool(run(n)) for n in (0, 1, 2, 3)] == [False, True, True, True]
+
+
+def _numpy_dedupe(x, beliefs, ok):
+    """Keep an ok item unless an EARLIER ok item has the same x and (within 1e-7) belief."""
+    out = np.array(ok, bool)
+    for i in range(len(x)):
+        for j in range(i):
+            if ok[j] and x[j] == x[i] and np.max(np.abs(beliefs[j] - beliefs[i])) < 1e-7:
+                out[i] = False
+    return out
+
+
+def test_dedupe_keeps_the_first_ok_copy_by_hand_and_against_a_numpy_loop():
+    """insert.py:30 (`jnp.any(..., axis=1)` -> `axis=0`: an item was dropped when a LATER item
+    repeated it, even one not being stored (a trial still going forward, a masked trial slot
+    at the root), so that backup was lost). By hand, then 300 random batches with repeats."""
+    from avr.pomdp.solver.insert import dedupe
+    b = np.array([[0.5, 0.5]] * 3, np.float32)
+    got = dedupe(np.array([0, 0, 1]), b, np.array([True, False, True]))
+    assert np.asarray(got).tolist() == [True, False, True]
+    got = dedupe(np.array([0, 0, 0]), b, np.array([True, True, True]))
+    assert np.asarray(got).tolist() == [True, False, False]
+    rng = np.random.default_rng(0)
+    f = jax.jit(dedupe)
+    for _ in range(300):
+        n = 6
+        x = rng.integers(0, 2, n)
+        beliefs = np.eye(3, dtype=np.float32)[rng.integers(0, 2, n)]
+        ok = rng.random(n) < 0.6
+        assert np.asarray(f(x, beliefs, ok)).tolist() == _numpy_dedupe(x, beliefs, ok).tolist()
+
+
+def test_insertions_refuse_beliefs_of_mass_at_most_1e_20_and_keep_the_rest_normalised():
+    """insert.py:59 (`belief.sum(-1) > 1e-20` -> `>=`). The threshold is the code's rule for
+    "no mass" (an empty point's sawtooth ratio is inf): a belief of mass exactly float32(1e-20)
+    is refused, one of 2e-20 is stored normalised (1, 0) with its value, and a non-finite value
+    is refused; the vectors' insertion has the same rule. This pins the boundary itself: the
+    mutant differs from the original only at a mass of exactly 1e-20."""
+    from avr.pomdp.solver.insert import insert_points, insert_vectors
+    from avr.problems.classic import tiger
+    st = init(prepare(tiger()), CFG, blind=np.zeros((3, 1, 2), np.float32),
+              corner=np.zeros((1, 2), np.float32), capacity=(64, 64))    # no bounds to compile
+    tiny = np.float32(1e-20)
+    belief = np.array([[tiny, 0], [2 * tiny, 0], [0.25, 0.75]], np.float32)
+    owner, ok = np.zeros(3, np.int32), np.ones(3, bool)
+    out = insert_points(st, belief, np.array([1.0, 2.0, np.inf], np.float32), owner, ok)
+    assert int(out.num_upper) == int(st.num_upper) + 1
+    m = int(st.num_upper)
+    np.testing.assert_array_equal(np.asarray(out.upper_beliefs)[m], [1.0, 0.0])
+    assert float(np.asarray(out.upper_values)[m]) == 2.0
+    n0 = int(st.num_lower)
+    vec = np.ones((3, 2), np.float32)
+    kids = np.zeros((3, st.lower_children.shape[1]), np.int32)
+    out = insert_vectors(st, vec, belief, np.zeros(3, np.int32), owner, ok, kids)
+    assert int(out.num_lower) == n0 + 2
+    np.testing.assert_array_equal(np.asarray(out.lower_beliefs)[n0:n0 + 2], belief[1:])
