@@ -6,6 +6,8 @@ inputs that reach the path the mutant changed.
 """
 from __future__ import annotations
 
+import time
+
 import jax
 import numpy as np
 import pytest
@@ -269,3 +271,69 @@ def test_insertions_refuse_beliefs_of_mass_at_most_1e_20_and_keep_the_rest_norma
     out = insert_vectors(st, vec, belief, np.zeros(3, np.int32), owner, ok, kids)
     assert int(out.num_lower) == n0 + 2
     np.testing.assert_array_equal(np.asarray(out.lower_beliefs)[n0:n0 + 2], belief[1:])
+
+
+def _two_state_model(discount):
+    """Two states; action 0 swaps them and hears noise, action 1 mostly stays and hears the
+    state with accuracy 0.8."""
+    from avr.pomdp.model import make_pomdp
+    t = np.zeros((2, 2, 2))
+    t[0] = [[0, 1], [1, 0]]
+    t[1] = [[0.9, 0.1], [0.1, 0.9]]
+    z = np.full((2, 2, 2), 0.5)
+    z[1] = [[0.8, 0.2], [0.2, 0.8]]
+    r = np.array([[0.0, 1.0], [0.5, 0.2]])
+    return make_pomdp(t, z, r, discount, np.array([0.5, 0.5])), t, z, r
+
+
+def test_batched_bounds_converge_at_discount_0999_against_numpy():
+    """setup.py:158 (`20.0 / (1.0 - gamma)` -> `20.0 * (1.0 - gamma)`: at most BOUND_MAX_ITERS
+    = 5000 iterations, which at discount 0.999 leave the bounds ~0.7 % short of their fixed
+    point: gamma^5000 = e^-5; float32 rounding alone leaves ~1e-4). Reference: each blind policy's value (I - g T_a)^-1 R_a and the
+    fast informed bound iterated to convergence in float64 NumPy (Hauskrecht 2000)."""
+    from avr.pomdp.bounds import batch_axes, prepare_batch
+    from avr.pomdp.solver.setup import batched_bounds
+    g = 0.999
+    m, t, z, r = _two_state_model(g)
+    momdps, _ = batch.reduce_batch([m, m], CFG)
+    pm = prepare_batch(momdps)
+    blind, corner = batched_bounds(pm, batch_axes(pm))
+    exact = np.stack([np.linalg.solve(np.eye(2) - g * t[a], r[a]) for a in range(2)])
+    q = np.full((2, 2), r.max() / (1 - g))
+    for _ in range(40_000):        # FIB: Q(a,s) = R + g sum_o max_a' sum_s' T Z Q(a', s')
+        tz = t[:, :, :, None] * z[:, None, :, :]                        # [A, S, S', O]
+        q = r + g * np.max(np.einsum("astu,bt->asub", tz, q), -1).sum(-1)
+    for v in range(2):
+        np.testing.assert_allclose(np.asarray(blind)[v, :, 0], exact, rtol=5e-4)   # f32: ~1e-4 at 0.999
+        np.testing.assert_allclose(np.asarray(corner)[v, 0], q.max(0), rtol=5e-4)
+
+
+def test_setup_bounds_runs_qmdp_before_fib_only_past_the_size_threshold(monkeypatch):
+    """setup.py:129 (FIB_QMDP_FIRST = 1 << 24 -> 0 << 24: every problem iterated QMDP before
+    FIB, on small ones a wasted pass; the converged bound is the same). The order of the bound
+    iterations `setup_bounds` asks for, recorded by a stand-in for `_bound`: blind then FIB on
+    a small problem with several slots per (x', o) group; blind then QMDP on one whose groups are
+    singletons (FIB = QMDP); blind, QMDP, FIB once A * |prob_obs| passes the threshold."""
+    from avr.pomdp.solver import setup
+    from avr.problems.rocksample import rocksample_momdp
+    calls = []
+
+    def stand_in(prepared, kind, q, deadline, max_iters):
+        calls.append(kind)
+        return q, True
+    monkeypatch.setattr(setup, "_bound", stand_in)
+    m, *_ = _two_state_model(0.9)
+    pm = prepare(m)
+    assert not pm.singleton_groups
+    assert pm.prob_obs.size * pm.reward.shape[0] <= setup.FIB_QMDP_FIRST
+    setup.setup_bounds(pm, time.perf_counter() + 60)
+    assert calls == ["blind", "fib"]
+    calls.clear()
+    monkeypatch.setattr(setup, "FIB_QMDP_FIRST", pm.prob_obs.size * pm.reward.shape[0] - 1)
+    setup.setup_bounds(pm, time.perf_counter() + 60)
+    assert calls == ["blind", "qmdp", "fib"]
+    calls.clear()
+    pt = prepare(rocksample_momdp(2, 1))         # deterministic moves: singleton groups
+    assert pt.singleton_groups
+    setup.setup_bounds(pt, time.perf_counter() + 60)
+    assert calls == ["blind", "qmdp"]
