@@ -337,3 +337,27 @@ def test_setup_bounds_runs_qmdp_before_fib_only_past_the_size_threshold(monkeypa
     assert pt.singleton_groups
     setup.setup_bounds(pt, time.perf_counter() + 60)
     assert calls == ["blind", "qmdp"]
+
+
+def test_trial_depth_keeps_the_trial_paths_within_64_mb_by_brute_force():
+    """config.py:197 (`config.trials * y_n` -> `config.trials / y_n` in `_path_room`: with
+    Y >= trials the 64 MB room was never applied, so a wide belief got paths of
+    max_depth x B x Y floats). Brute force: the depth is the largest T <= min(horizon,
+    max_depth) whose [T, B, Y] float32 paths fit in 64 MiB, but never below min_depth; the
+    static path length likewise with the horizon left out."""
+    import math
+    from avr.pomdp.solver.config import path_length, trial_depth
+    capped = 0
+    for trials in (1, 4, 16):
+        for y_n in (1, 3, 1000, 30_000, 200_000, 10 ** 6):
+            for g in (0.5, 0.95, 0.999):
+                cfg = SolverConfig(trials=trials)
+                horizon = math.ceil(math.log(cfg.horizon_tail) / math.log(g))
+                top = min(horizon, cfg.max_depth)
+                fits = [t for t in range(1, top + 1) if 4 * t * trials * y_n <= 64 << 20]
+                want = max(max(fits, default=0), cfg.min_depth)
+                assert trial_depth(cfg, g, y_n) == want, (trials, y_n, g)
+                capped += want < top
+            fits = [t for t in range(1, cfg.max_depth + 1) if 4 * t * trials * y_n <= 64 << 20]
+            assert path_length(cfg, y_n) == max(max(fits, default=0), cfg.min_depth)
+    assert capped >= 6
