@@ -213,7 +213,9 @@ def test_budget_that_cannot_fill_needs_no_compaction():
     assert batch._fits(cap, CFG, a_n, x_n, steps)
     assert not batch._fits(CAP, CFG, a_n, x_n, 40)
     blind, corner = batch.batched_bounds(pm, batch.batch_axes(pm))
-    args = (pm, blind, corner, jax.random.key(2), jnp.float32(-1.0), jnp.int32(steps))
+    m_n = len(models)       # _run takes each variant's budget: precision [M], steps [M]
+    args = (pm, blind, corner, jax.random.key(2), jnp.full(m_n, -1.0, jnp.float32),
+            jnp.full(m_n, steps, jnp.int32))
     with_c = batch._run(*args, config=CFG, capacity=cap, compaction=True)
     without = batch._run(*args, config=CFG, capacity=cap, compaction=False)
     assert without[3].tolist() == with_c[3].tolist() == [steps] * len(models)
