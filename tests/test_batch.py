@@ -223,19 +223,32 @@ def test_budget_that_cannot_fill_needs_no_compaction():
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_a_budget_too_long_to_fit_gets_the_buffers_solve_starts_with():
+    """A budget whose every possible insertion cannot fit max_vectors / max_points gets, per
+    variant, the buffers `solve` starts with (`state.capacities` -> `buffer_capacity`), not
+    room for four rounds:
+    256 VPR variants at 512 rounds of 4 trials of depth 32 (docs/performance.md, 23 Dec) got
+    (1024, 2048), compaction then cut every owner to its newest 56 points, and the upper bound
+    stalled at gap 3.66 where `solve` reached 0.5. Shapes of that task: A = 10, X = 18, Y = 4."""
+    from avr.pomdp.solver.state import buffer_capacity
+    cfg = SolverConfig(trials=4, depth=32)
+    a_n, x_n, y_n = 10, 18, 4
+    cap = batch.default_capacity(cfg, y_n, a_n, x_n, steps=512)
+    assert not batch._fits(cap, cfg, a_n, x_n, 512)          # compaction stays in the program
+    assert cap == buffer_capacity(cfg, a_n, x_n, y_n, cfg.trials * cfg.depth) == (
+        cfg.max_vectors, cfg.max_points)
+    # a budget that fits keeps its exact room (no compaction needed)
+    small = batch.default_capacity(cfg, y_n, a_n, x_n, steps=8)
+    assert batch._fits(small, cfg, a_n, x_n, 8) and small[0] < cap[0]
+
+
 def test_trial_slots_equal_the_unpadded_solve_and_share_one_program():
     """trials = 2 run in a program of 4 trial slots (2 masked off) give the same bounds, rounds
-    and policies as the 2-slot program; a trials = 4 call then reuses that program.
-    With point_cap 8 (it fires: 14 points of one owner after 9 rounds, 2 * 8 the limit) and
-    compaction on (CAP cannot hold 12 rounds), so `drive`'s room tests must count the active
-    trials, not the slots: counting the slots (batch.py:248's mutant, issue 23) capped the
-    padded program earlier and moved its upper bound by 8e-4."""
+    and policies as the 2-slot program; a trials = 4 call then reuses that program."""
     models = pomdp_variants()
     cfg2 = SolverConfig(trials=2, depth=16)
-    plain = solve_batch(models, cfg2, jax.random.key(3), steps=12, capacity=CAP, point_cap=8)
-    padded = solve_batch(models, cfg2, jax.random.key(3), steps=12, capacity=CAP, trial_slots=4,
-                         point_cap=8)
-    assert np.asarray(plain.state.upper_count).max() > 8     # the cap had work to do
+    plain = solve_batch(models, cfg2, jax.random.key(3), steps=12, capacity=CAP)
+    padded = solve_batch(models, cfg2, jax.random.key(3), steps=12, capacity=CAP, trial_slots=4)
     np.testing.assert_array_equal(plain.lower, padded.lower)
     np.testing.assert_array_equal(plain.upper, padded.upper)
     np.testing.assert_array_equal(plain.rounds, padded.rounds)
@@ -244,6 +257,6 @@ def test_trial_slots_equal_the_unpadded_solve_and_share_one_program():
         np.testing.assert_array_equal(np.asarray(a.action), np.asarray(b.action))
     stored = batch._COMPILED.stored
     full = solve_batch(models, SolverConfig(trials=4, depth=16), jax.random.key(3), steps=12,
-                       capacity=CAP, trial_slots=4, point_cap=8)
+                       capacity=CAP, trial_slots=4)
     assert batch._COMPILED.stored == stored and full.compile_s < 0.5   # no new program
     assert np.all(full.lower <= full.upper + 1e-5)

@@ -29,7 +29,8 @@ def _oldest_point_state():
     at the owner's FIRST point."""
     model = random_momdp(0, x=3, y=3)
     pm = prepare(model)
-    st = init(pm, CFG, capacity=(64, 64))
+    st = init(pm, CFG, blind=np.zeros((2, 3, 3), np.float32),         # no bounds to compile
+              corner=np.full((3, 3), 10.0, np.float32), capacity=(64, 64))
     x = 0
     lv = np.array([[0.5, 0.5, 0.5], [-10, 1, -10], [-10, -10, 1]], np.float32)
     vec = (lv, np.full((3, 3), 1 / 3, np.float32), np.zeros(3, np.int32), np.full(3, x, np.int32))
@@ -361,3 +362,31 @@ def test_trial_depth_keeps_the_trial_paths_within_64_mb_by_brute_force():
             fits = [t for t in range(1, cfg.max_depth + 1) if 4 * t * trials * y_n <= 64 << 20]
             assert path_length(cfg, y_n) == max(max(fits, default=0), cfg.min_depth)
     assert capped >= 6
+
+
+@pytest.mark.slow
+def test_padded_trial_slots_cap_points_when_the_unpadded_program_does():
+    """batch.py:248 (`trials = config.trials if n_trials is None else n_trials` flipped: with
+    n_trials given, as solve_batch always gives it, `drive`'s room tests counted the program's
+    trial SLOTS instead of the active trials). tests/test_batch.py's trial-slots test with
+    point_cap 8, which fires (one owner of a variant holds 14 points, 2 * 8 the limit) and
+    compaction on (CAP cannot hold 12 rounds): 2 trials in 4 slots must give the 2-slot
+    program's bounds, rounds, point counts and policies exactly; counting the slots capped the
+    padded program earlier and moved an upper bound by 8e-4. Slow: two programs with the cap
+    compile in ~100 s on CPU."""
+    from avr.pomdp.solver.batch import solve_batch
+    from test_batch import CAP, pomdp_variants
+    models = pomdp_variants()
+    cfg2 = SolverConfig(trials=2, depth=16)
+    kw = dict(steps=12, capacity=CAP, point_cap=8)
+    plain = solve_batch(models, cfg2, jax.random.key(3), **kw)
+    padded = solve_batch(models, cfg2, jax.random.key(3), trial_slots=4, **kw)
+    cnt = np.asarray(plain.state.upper_count)
+    assert cnt.max() > 8                                  # the cap had work to do
+    np.testing.assert_array_equal(plain.rounds, padded.rounds)
+    np.testing.assert_array_equal(plain.lower, padded.lower)
+    np.testing.assert_array_equal(plain.upper, padded.upper)
+    np.testing.assert_array_equal(cnt, np.asarray(padded.state.upper_count))
+    for a, b in zip(plain.alphas, padded.alphas):
+        np.testing.assert_array_equal(np.asarray(a.values), np.asarray(b.values))
+        np.testing.assert_array_equal(np.asarray(a.action), np.asarray(b.action))
