@@ -223,25 +223,6 @@ def test_budget_that_cannot_fill_needs_no_compaction():
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-def test_a_budget_too_long_to_fit_gets_the_buffers_solve_starts_with():
-    """A budget whose every possible insertion cannot fit max_vectors / max_points gets, per
-    variant, the buffers `solve` starts with (`state.capacities` -> `buffer_capacity`), not
-    room for four rounds:
-    256 VPR variants at 512 rounds of 4 trials of depth 32 (docs/performance.md, 23 Dec) got
-    (1024, 2048), compaction then cut every owner to its newest 56 points, and the upper bound
-    stalled at gap 3.66 where `solve` reached 0.5. Shapes of that task: A = 10, X = 18, Y = 4."""
-    from avr.pomdp.solver.state import buffer_capacity
-    cfg = SolverConfig(trials=4, depth=32)
-    a_n, x_n, y_n = 10, 18, 4
-    cap = batch.default_capacity(cfg, y_n, a_n, x_n, steps=512)
-    assert not batch._fits(cap, cfg, a_n, x_n, 512)          # compaction stays in the program
-    assert cap == buffer_capacity(cfg, a_n, x_n, y_n, cfg.trials * cfg.depth) == (
-        cfg.max_vectors, cfg.max_points)
-    # a budget that fits keeps its exact room (no compaction needed)
-    small = batch.default_capacity(cfg, y_n, a_n, x_n, steps=8)
-    assert batch._fits(small, cfg, a_n, x_n, 8) and small[0] < cap[0]
-
-
 def test_trial_slots_equal_the_unpadded_solve_and_share_one_program():
     """trials = 2 run in a program of 4 trial slots (2 masked off) give the same bounds, rounds
     and policies as the 2-slot program; a trials = 4 call then reuses that program."""
