@@ -280,6 +280,113 @@ def smoothed_objective(pieces: TaskPieces, j_m: Array, j_e: Array, lam: Array, *
 
 
 # ----------------------------------------------------------------------------------------------
+# The same smoothed planner scored on tuning instances: an initial scan at the start, the
+# observations of each instance's recorded test scans, the decision loss against its true object.
+
+class TuningTruth(NamedTuple):
+    """What scores a plan on I tuning instances that share one planning model (its pieces)."""
+    obs: Array          # [I, V, O]  Pr(o | scan at v) of instance i: its recorded test scans' histogram
+    loss: Array         # [I, G]     J_H(guess g, the true object of i): eq. 2 at the true yaw
+    wrong: Array        # [I, G]     1 where guess g names another class than i's true class
+
+
+def truth_of(test_obs, true_class, true_yaw, hyp_class, hyp_yaw, yaw_period, wrong_class_cost,
+             orientation_weight, num_obs: int, dtype=jnp.float64) -> TuningTruth:
+    """TuningTruth of I instances from their test scans test_obs [I, V, M] (observation ids) and
+    true (class [I], yaw [I] rad); hypotheses (hyp_class [H], hyp_yaw [H]), class periods [K]
+    (0: symmetric). The decision loss is eq. 2 against the true (off-grid) yaw: wrong_class_cost
+    across classes, orientation_weight times the yaw distance up to the class's symmetry within."""
+    test_obs = np.asarray(test_obs)
+    counts = np.stack([np.stack([np.bincount(row, minlength=num_obs) for row in inst])
+                       for inst in test_obs]).astype(np.float64)                      # [I, V, O]
+    obs = counts / counts.sum(-1, keepdims=True)
+    hyp_class, hyp_yaw = np.asarray(hyp_class), np.asarray(hyp_yaw, np.float64)
+    loss, wrong = [], []
+    for c, yaw in zip(np.asarray(true_class), np.asarray(true_yaw, np.float64)):
+        same = hyp_class == c
+        ori = task.orientation_distance(hyp_yaw, np.full(hyp_yaw.shape, yaw),
+                                        float(np.asarray(yaw_period)[c]))
+        loss.append(np.where(same, orientation_weight * ori, wrong_class_cost))
+        wrong.append((~same).astype(np.float64))
+    cast = lambda a: jnp.asarray(np.asarray(a, np.float64), dtype)
+    return TuningTruth(obs=cast(obs), loss=cast(loss), wrong=cast(wrong))
+
+
+def _scan(belief, obs_prob):
+    """Bayes update of beliefs [L, H] by a scan at every viewpoint: (prob [L, V, O], posterior
+    [L, V, O, H]) under obs_prob [V, H, O]."""
+    joint = belief[:, None, None, :] * jnp.transpose(obs_prob, (0, 2, 1))[None]       # [L, V, O, H]
+    prob = joint.sum(-1)
+    return prob, joint / jnp.maximum(prob, TINY)[..., None]
+
+
+def tuning_score(pieces: TaskPieces, truth: TuningTruth, j_m: Array, j_e: Array, lam: Array, *,
+                 horizon: int, temperature: float, penalty: float) -> PlanScore:
+    """Score on the tuning instances of the plan the smoothed planner makes with view costs lam.
+
+    Episodes as the tuning runs: start at x0 ~ pieces.initial_x, scan there, then at most
+    `horizon` moves (each a scan), then decide. Planner: as `smoothed_objective` (exact DP over
+    the model's belief tree, costs move + view_cost(lam) and J_H, discount gamma, softmax at
+    `temperature`), beliefs by Bayes under pieces.obs_prob from the uniform prior. Score: the same
+    stochastic plan with each scan's observation drawn from the instance's own test scans
+    (truth.obs, independent draws), charged J_E(v) / mean J_E per scan (the initial one included)
+    plus `penalty` times truth.loss of the decision; exact over the tree, mean over the I
+    instances. Level k of the tree holds V O (V O)^k nodes. -> PlanScore (minimise objective;
+    plan_value: the planner's soft value after the initial scan, mean over the starts)."""
+    obs = pieces.obs_prob                                                           # [V, H, O]
+    num_v, num_h, num_o = obs.shape
+    num_i = truth.obs.shape[0]
+    cost = view_cost(j_m, j_e, lam)                                                 # [V]
+    energy = j_e / j_e.mean()                                                       # [V]
+    gamma, t = pieces.discount, jnp.asarray(temperature, cost.dtype)
+    zeros = jnp.zeros_like(energy)
+    scan_score = jnp.stack([energy, zeros, zeros, jnp.ones_like(energy)], -1)        # [V, C]
+    decide_score = jnp.stack([jnp.zeros_like(truth.loss), truth.loss, truth.wrong,
+                              jnp.zeros_like(truth.loss)], -1)                       # [I, G, C]
+    # the tree: roots (x0, o0) after the initial scan, then `horizon` levels of moves
+    prior = jnp.full((1, num_h), 1.0 / num_h, obs.dtype)
+    _, post = _scan(prior, obs)                                                     # [1, V, O, H]
+    belief = post.reshape(-1, num_h)                                                # [V O, H]
+    x = jnp.repeat(jnp.arange(num_v), num_o)                                        # [V O]
+    levels = []
+    for _ in range(int(horizon)):
+        prob, post = _scan(belief, obs)
+        levels.append((belief, x, prob))
+        belief = post.reshape(-1, num_h)
+        x = jnp.tile(jnp.repeat(jnp.arange(num_v), num_o), levels[-1][0].shape[0])
+
+    def decide(b):
+        q = -b @ pieces.decision.T                                                  # [L, G]
+        w = jax.nn.softmax(q / t, axis=-1)
+        return (w * q).sum(-1), jnp.einsum("lg,igc->lic", w, decide_score)          # [L], [L, I, C]
+
+    value, score = decide(belief)
+    for b, xs, prob in reversed(levels):
+        num_l = b.shape[0]
+        v_next = value.reshape(num_l, num_v, num_o)
+        s_next = jnp.einsum("ivo,lvoic->livc", truth.obs,
+                            score.reshape(num_l, num_v, num_o, num_i, 4))           # [L, I, V, C]
+        q_move = -(pieces.move_cost[xs] + cost[None]) + gamma * (prob * v_next).sum(-1)
+        q_dec = -b @ pieces.decision.T
+        q = jnp.concatenate([q_move, q_dec], axis=-1)                               # [L, V + G]
+        w = jax.nn.softmax(q / t, axis=-1)
+        value = (w * q).sum(-1)
+        per_action = jnp.concatenate(
+            [s_next + scan_score[None, None], jnp.broadcast_to(decide_score[None],
+                                                               (num_l,) + decide_score.shape)],
+            axis=2)                                                                 # [L, I, A, C]
+        score = jnp.einsum("la,liac->lic", w, per_action)
+    # the initial scan at x0: its energy, then its observation from the instance's scans
+    score0 = scan_score[None] + jnp.einsum("ivo,voic->ivc", truth.obs,
+                                           score.reshape(num_v, num_o, num_i, 4))   # [I, V, C]
+    total = jnp.einsum("v,ivc->c", pieces.initial_x, score0) / num_i                # [C]
+    prob0 = jnp.einsum("h,vho->vo", prior[0], obs)                                  # [V, O]
+    value0 = pieces.initial_x @ (prob0 * value.reshape(num_v, num_o)).sum(-1)
+    return PlanScore(objective=total[0] + penalty * total[1], energy=total[0], loss=total[1],
+                     p_wrong=total[2], scans=total[3], plan_value=value0)
+
+
+# ----------------------------------------------------------------------------------------------
 # A small task: synthetic observation model, the paper's cost terms (configs/aor_small.yaml).
 
 HYP_CLASS = np.array([0, 0, 1, 1])                     # [H] 2 classes x 2 yaws

@@ -12,6 +12,9 @@ checks):
     graph_envelope(model, graph)                   max over the graph's nodes at b0 (envelope)
     backup_lower_bound(model, beliefs, rounds=R)   lower bound after R point-based backups at a
                                                    fixed belief set (lax.scan; envelope gradient)
+    smoothed_backup_score(dm, plan_reward, beliefs, the same backups with every arg-max a softmax:
+                          rounds=R, temperature=T) the exact score of a smoothed planner's plan
+                                                   (tuning costs by gradient)
 
 each with respect to the reward, the observation and transition probabilities (through
 `DiffParams`: softmax logits keep every row on the simplex) and the discount. The model may be
@@ -322,6 +325,55 @@ def backup_lower_bound(model, beliefs: Array, *, rounds: int) -> BackupResult:
     return BackupResult(value=value, alphas=final,
                         action=jnp.concatenate([jnp.arange(num_a, dtype=jnp.int32), acts[-1]]),
                         graph=graph)
+
+
+def smoothed_backup_score(dm: DenseModel, plan_reward: Array, beliefs: Array, *, rounds: int,
+                          temperature: float, score_reward: Optional[Array] = None,
+                          score_model: Optional[DenseModel] = None) -> Array:
+    """Exact score of the plan a SMOOTHED point-based planner makes with reward `plan_reward`.
+
+    The planner is `backup_lower_bound` at `beliefs` [B, S] for `rounds` rounds with every arg-max
+    (successor vector per (a, z), action per point, vector at each root) replaced by a softmax at
+    `temperature` (reward units): a stochastic conditional plan, smooth in every parameter.
+    Planner vectors P use plan_reward [A, S] and dm's dynamics and choose the weights; score
+    vectors E use score_reward [A, S] (dm.reward when None) and score_model's dynamics (dm when
+    None: e.g. the observation model of another domain) with the same weights. ->
+    sum_x0 softmax(P . root_x0 / T) . (E . root_x0) [], exact (no sampling)."""
+    if int(rounds) < 1:
+        raise ValueError(f"smoothed_backup_score: rounds must be >= 1, got {rounds}")
+    score_model = dm if score_model is None else score_model
+    r_plan = jnp.asarray(plan_reward, dm.reward.dtype)                              # [A, S]
+    r_score = dm.reward if score_reward is None else jnp.asarray(score_reward, dm.reward.dtype)
+    beliefs = jnp.asarray(beliefs, dm.reward.dtype)                                 # [B, S]
+    t = jnp.asarray(temperature, dm.reward.dtype)
+
+    def blind(model, r):
+        lhs = jnp.eye(r.shape[1], dtype=r.dtype)[None] - model.discount * model.transition
+        return jnp.linalg.solve(lhs, r[..., None])[..., 0]                          # [A, S]
+
+    def steps(model):                                  # [A, Z, S, S'] T(s'|s, a) Z(z|s', a)
+        return model.transition[:, None] * jnp.swapaxes(model.observation, 1, 2)[:, :, None, :]
+
+    step_p, step_e = steps(dm), steps(score_model)
+    p_blind, e_blind = blind(dm, r_plan), blind(score_model, r_score)
+    w0 = jax.nn.softmax(beliefs @ p_blind.T / t, axis=1)                            # [B, A]
+
+    def backup(carry, _):
+        p_pts, e_pts = carry                                                        # [B, S] each
+        g_p = jnp.einsum("azst,mt->azms", step_p, jnp.concatenate([p_blind, p_pts]))  # [A, Z, M, S]
+        g_e = jnp.einsum("azst,mt->azms", step_e, jnp.concatenate([e_blind, e_pts]))
+        w = jax.nn.softmax(jnp.einsum("azms,bs->bazm", g_p, beliefs) / t, -1)       # [B, A, Z, M]
+        q_p = r_plan[None] + dm.discount * jnp.einsum("bazm,azms->bas", w, g_p)    # [B, A, S]
+        q_e = r_score[None] + score_model.discount * jnp.einsum("bazm,azms->bas", w, g_e)
+        wa = jax.nn.softmax(jnp.einsum("bas,bs->ba", q_p, beliefs) / t, -1)         # [B, A]
+        return (jnp.einsum("ba,bas->bs", wa, q_p), jnp.einsum("ba,bas->bs", wa, q_e)), None
+
+    (p_pts, e_pts), _ = jax.lax.scan(backup, (w0 @ p_blind, w0 @ e_blind), None,
+                                     length=int(rounds))
+    final_p = jnp.concatenate([p_blind, p_pts])                                     # [A + B, S]
+    final_e = jnp.concatenate([e_blind, e_pts])
+    w_root = jax.nn.softmax(dm.roots @ final_p.T / t, axis=1)                        # [X, A + B]
+    return jnp.sum(w_root * (dm.roots @ final_e.T))
 
 
 def _backup_graph(acts, succ, start_pick, num_a, num_b, num_z, root_scores) -> PolicyGraph:
