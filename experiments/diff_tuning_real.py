@@ -4,6 +4,7 @@ docs/differentiable.md ("... on the calibration data", "... on the tuning data")
 
     python -m experiments.diff_tuning_real vpr-inputs      # CPU: perception (cached) -> .bench/
     python -m experiments.diff_tuning_real vpr > docs/bench/diff_tuning_vpr_calibration.txt
+    python -m experiments.diff_tuning_real vpr=0        # one workspace
     python -m experiments.diff_tuning_real aor > docs/bench/diff_tuning_aor_tuning.txt
 
 vpr-inputs: for each workspace of configs/vpr_small.yaml, the CALIBRATION instance
@@ -116,13 +117,16 @@ def vpr_inputs() -> None:
         print(f"ws{inst['workspace']}: {json.dumps(meta)}", flush=True)
 
 
-def vpr_tune() -> None:
+def vpr_tune(workspaces: str = "") -> None:
+    """workspaces: "0,2" for some of them (all inputs found when empty)."""
     from avr.vpr import diff as VD
     from avr.vpr.task import Costs, Grid, build_momdp
-    _header("vpr")
+    _header("vpr" + (f"={workspaces}" if workspaces else ""))
     jax.config.update("jax_enable_compilation_cache", False)
     spacing = _spacing(GRID_B, GRID_L)
     files = sorted(INPUTS.glob("vpr_ws*.npz"))
+    if workspaces:
+        files = [INPUTS / f"vpr_ws{int(w)}.npz" for w in workspaces.split(",")]
     if not files:
         raise SystemExit(f"no inputs under {INPUTS}: run `vpr-inputs` first")
     with jax.enable_x64(True):
@@ -286,7 +290,9 @@ def aor_tune() -> None:
 
 def main(parts):
     for part in parts:
-        {"vpr-inputs": vpr_inputs, "vpr": vpr_tune, "aor": aor_tune}[part]()
+        name, _, arg = part.partition("=")
+        fn = {"vpr-inputs": vpr_inputs, "vpr": vpr_tune, "aor": aor_tune}[name]
+        fn(arg) if arg else fn()
 
 
 if __name__ == "__main__":
