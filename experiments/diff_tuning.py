@@ -25,6 +25,7 @@ from avr.pomdp import diff as D
 from avr.pomdp.model import AlphaVectors, as_momdp, dense_transition, make_pomdp
 from avr.pomdp.simulate import episode_returns
 from avr.problems import rocksample, route_classification, tiger
+from avr.vpr import diff as VD
 from avr.vpr.task import Costs, Grid, build_momdp
 from avr.problems.routes import route_image_model
 from avr.provenance import provenance
@@ -204,8 +205,8 @@ def fd_cases():
 # ----------------------------------------------------------------------------------------------
 # Tuning (C_b, C_l) by gradient vs a grid, on a smoothed planner (stated objective below).
 
-TEMPERATURE = 2.0       # softmax temperature of the smoothed planner, in reward units
-TUNE_ROUNDS = 6         # point-based backup rounds
+TEMPERATURE = VD.TEMPERATURE    # 2.0: softmax temperature of the smoothed planner (reward units)
+TUNE_ROUNDS = VD.ROUNDS         # 6 point-based backup rounds
 GRID_B = np.linspace(0.0, 20.0, 21)      # C_b grid, spacing 1
 GRID_L = np.linspace(0.0, 40.0, 21)      # C_l grid, spacing 2
 SPACING = np.array([GRID_B[1] - GRID_B[0], GRID_L[1] - GRID_L[0]])
@@ -222,55 +223,12 @@ TUNE_RATE, TUNE_FINAL_RATE = 2.0 * SPACING, 0.1 * SPACING
 
 def make_objective(image, grid, beliefs_depth=2, max_points=30):
     """J(C_b, C_l): expected discounted return under TRUE_COSTS of the plan a smoothed
-    point-based planner makes when it plans with costs (C_b, C_l).
-
-    The planner is backup_lower_bound with every arg-max replaced by a softmax at TEMPERATURE
-    (a stochastic conditional plan, so its value under any reward is exact and smooth in C):
-    planner vectors P use the reward R_C and choose the weights; evaluation vectors E use the
-    true reward R_true with the same weights. J = sum_x0 softmax(P . root / T) . (E . root).
-    """
-    def rewards(costs):
-        return np.asarray(build_momdp(grid, image, costs, 0.95).reward, np.float64)
-    template = build_momdp(grid, image, TRUE_COSTS, 0.95)
-    r0 = rewards(Costs(image_cost=0.0, move_cost=0.0))
-    d_image = rewards(Costs(image_cost=1.0, move_cost=0.0)) - r0
-    d_move = rewards(Costs(image_cost=0.0, move_cost=1.0)) - r0
-    params = D.params_of(template, jnp.float64)
-    dm = D.dense_model(D.model_of(params, template))
-    beliefs = jnp.asarray(D.reachable_beliefs(D.model_of(params, template), beliefs_depth,
-                                              max_points=max_points))
-    num_a, num_s = dm.reward.shape
-    r_true = dm.reward                                                    # [A, S]
-    step = dm.transition[:, None] * jnp.swapaxes(dm.observation, 1, 2)[:, :, None, :]
-    eye = jnp.eye(num_s)
-
-    def blind(r):
-        return jnp.linalg.solve(eye[None] - dm.discount * dm.transition, r[..., None])[..., 0]
-
-    def objective(c):
-        r_plan = (jnp.asarray(r0) + c[0] * d_image + c[1] * d_move).reshape(num_a, num_s)
-        p_blind, e_blind = blind(r_plan), blind(r_true)                   # [A, S] each
-        w0 = jax.nn.softmax(beliefs @ p_blind.T / TEMPERATURE, axis=1)    # [B, A]
-        start = (w0 @ p_blind, w0 @ e_blind)                              # [B, S] each
-
-        def backup(carry, _):
-            p_pts, e_pts = carry
-            cand_p = jnp.concatenate([p_blind, p_pts])                    # [M, S]
-            cand_e = jnp.concatenate([e_blind, e_pts])
-            g_p = jnp.einsum("azst,mt->azms", step, cand_p)                # [A, Z, M, S]
-            g_e = jnp.einsum("azst,mt->azms", step, cand_e)
-            w = jax.nn.softmax(jnp.einsum("azms,bs->bazm", g_p, beliefs) / TEMPERATURE, -1)
-            q_p = r_plan[None] + dm.discount * jnp.einsum("bazm,azms->bas", w, g_p)  # [B, A, S]
-            q_e = r_true[None] + dm.discount * jnp.einsum("bazm,azms->bas", w, g_e)
-            wa = jax.nn.softmax(jnp.einsum("bas,bs->ba", q_p, beliefs) / TEMPERATURE, -1)
-            return (jnp.einsum("ba,bas->bs", wa, q_p), jnp.einsum("ba,bas->bs", wa, q_e)), None
-
-        (p_pts, e_pts), _ = jax.lax.scan(backup, start, None, length=TUNE_ROUNDS)
-        final_p = jnp.concatenate([p_blind, p_pts])
-        final_e = jnp.concatenate([e_blind, e_pts])
-        w_root = jax.nn.softmax(dm.roots @ final_p.T / TEMPERATURE, axis=1)  # [X, N]
-        return jnp.sum(w_root * (dm.roots @ final_e.T))
-    return objective, int(beliefs.shape[0])
+    point-based planner makes when it plans with costs (C_b, C_l): `avr.vpr.diff.smoothed_objective`
+    (backup_lower_bound with every arg-max a softmax at TEMPERATURE, TUNE_ROUNDS rounds;
+    `avr.pomdp.diff.smoothed_backup_score`). -> (J, number of belief points)."""
+    pieces = VD.cost_pieces(grid, image, TRUE_COSTS, 0.95)
+    return VD.smoothed_objective(pieces, temperature=TEMPERATURE, rounds=TUNE_ROUNDS,
+                                 beliefs_depth=beliefs_depth, max_points=max_points)
 
 
 def tune():
