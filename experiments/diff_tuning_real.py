@@ -5,6 +5,7 @@ docs/differentiable.md ("... on the calibration data", "... on the tuning data")
     python -m experiments.diff_tuning_real vpr-inputs      # CPU: perception (cached) -> .bench/
     python -m experiments.diff_tuning_real vpr > docs/bench/diff_tuning_vpr_calibration.txt
     python -m experiments.diff_tuning_real vpr=0        # one workspace
+    python -m experiments.diff_tuning_real vpr-batched  # starts vmapped, grid in one batch (GPU)
     python -m experiments.diff_tuning_real aor > docs/bench/diff_tuning_aor_tuning.txt
 
 vpr-inputs: for each workspace of configs/vpr_small.yaml, the CALIBRATION instance
@@ -117,11 +118,13 @@ def vpr_inputs() -> None:
         print(f"ws{inst['workspace']}: {json.dumps(meta)}", flush=True)
 
 
-def vpr_tune(workspaces: str = "") -> None:
-    """workspaces: "0,2" for some of them (all inputs found when empty)."""
+def vpr_tune(workspaces: str = "", batched: bool = False) -> None:
+    """workspaces: "0,2" for some of them (all inputs found when empty). batched: the same
+    searches with the 5 starts vmapped together and the grid's 441 points in one vmapped batch
+    (same iterates and values; only the execution differs: for a GPU)."""
     from avr.vpr import diff as VD
     from avr.vpr.task import Costs, Grid, build_momdp
-    _header("vpr" + (f"={workspaces}" if workspaces else ""))
+    _header(("vpr-batched" if batched else "vpr") + (f"={workspaces}" if workspaces else ""))
     jax.config.update("jax_enable_compilation_cache", False)
     spacing = _spacing(GRID_B, GRID_L)
     files = sorted(INPUTS.glob("vpr_ws*.npz"))
@@ -143,8 +146,10 @@ def vpr_tune(workspaces: str = "") -> None:
             paper = np.array([costs.image_cost, costs.move_cost])
             starts = _starts(paper, GRID_B, GRID_L)
             adam = tuning.multistart_adam(objective, starts, steps=STEPS, rate=RATE * spacing,
-                                          final_rate=FINAL_RATE * spacing, lower=0.0)
-            grid_res = tuning.grid_search(objective, GRID_B, GRID_L)
+                                          final_rate=FINAL_RATE * spacing, lower=0.0,
+                                          vmap_starts=batched)
+            grid_res = tuning.grid_search(objective, GRID_B, GRID_L,
+                                          batch_size=len(GRID_B) * len(GRID_L) if batched else None)
             crit = tuning.criterion(adam, grid_res, spacing)
             t = pieces.template
             print(f"\n## workspace {meta['workspace']}: calibration instance (scene seed "
@@ -291,7 +296,8 @@ def aor_tune() -> None:
 def main(parts):
     for part in parts:
         name, _, arg = part.partition("=")
-        fn = {"vpr-inputs": vpr_inputs, "vpr": vpr_tune, "aor": aor_tune}[name]
+        fn = {"vpr-inputs": vpr_inputs, "vpr": vpr_tune, "aor": aor_tune,
+              "vpr-batched": lambda w="": vpr_tune(w, batched=True)}[name]
         fn(arg) if arg else fn()
 
 
