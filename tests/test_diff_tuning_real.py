@@ -125,9 +125,10 @@ def test_tuning_score_gradient_matches_central_differences():
 
 def test_truth_of_counts_scans_and_scores_the_true_yaw():
     hyp_class, hyp_yaw = np.array([0, 0, 1, 1]), np.array([0.0, np.pi, 0.0, np.pi / 2])
-    tr = AD.truth_of(np.array([[[0, 0, 2]], [[1, 1, 1]]]), np.array([0, 1]),
-                     np.array([0.25, np.pi - 0.1]), hyp_class, hyp_yaw, np.array([2 * np.pi, np.pi]),
-                     4.0, 1.0, 3)
+    with jax.enable_x64(True):
+        tr = AD.truth_of(np.array([[[0, 0, 2]], [[1, 1, 1]]]), np.array([0, 1]),
+                         np.array([0.25, np.pi - 0.1]), hyp_class, hyp_yaw,
+                         np.array([2 * np.pi, np.pi]), 4.0, 1.0, 3)
     np.testing.assert_allclose(tr.obs[0, 0], [2 / 3, 0, 1 / 3])
     np.testing.assert_allclose(tr.obs[1, 0], [0, 1, 0])
     # class 0 (no symmetry), truth 0.25 rad: guesses 0 and pi are 0.25 and pi - 0.25 away

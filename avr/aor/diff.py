@@ -21,6 +21,9 @@ What is differentiated, and how (docs/differentiable.md, "Paper 2"):
 * `smoothed_objective`: a finite-horizon planner on the exact belief tree with every arg-max
   replaced by a softmax at `temperature`; its stochastic plan is scored exactly (energy per run
   plus a misclassification penalty), smooth in lambda.
+* `tuning_score`: the same planner as the tuning runs play it (an initial scan, then at most
+  `horizon` moves), scored on tuning instances (`TuningTruth`, `truth_of`): each scan's
+  observation from the instance's recorded test scans, the decision loss against its true object.
 
 The view cost is `avr.robot.ingraph.view_cost`: lambda1 J_M / mean J_M + lambda2 J_E / mean J_E,
 the means over the (all reachable) viewpoints of the task. Axis glossary: V viewpoints, H
