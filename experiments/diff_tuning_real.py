@@ -186,7 +186,7 @@ def aor_instances(cfg) -> dict:
     """The tuning split's instances (tune.seeds x scenes, object 0): their shared planning model
     (obs_prob, move costs, J_H, reachable views and their IK configurations), the tuning starts
     (even view indices), and each instance's test scans and true object."""
-    from avr.aor import pipeline, scenes
+    from avr.aor import objects, pipeline, scenes
     from avr.aor.planning import planning_model
     from avr.aor.viewtable import robot_table
     rec, om = pipeline.perception(cfg)
@@ -199,7 +199,6 @@ def aor_instances(cfg) -> dict:
             pm = planning_model(cfg, om, table, pkey)
             scans = scenes.test_scans(cfg, rec, om, inst, 0, pm.views)
             c, _, _, yaw = inst.spec[0]
-            from avr.aor import objects
             models.append((pkey, pm, table))
             test_obs.append(scans["obs"])
             true_class.append(om.class_ids.index(objects.class_index(c)))
