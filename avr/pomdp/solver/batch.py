@@ -70,7 +70,8 @@ class BatchResult:
 # solve_batch's config when none is given: `SolverConfig()` with 32 trials per round (not 8).
 # A round's trials run in parallel, and rounds to a gap fall about as 1 / trials (the trials
 # needed do not change): on bench_batch's VPR variants gap 0.5 took 74-395 rounds of 8 trials
-# and 20-90 of 32, for about the same CPU time (docs/performance.md, 26 Dec). On an accelerator
+# and 20-90 of 32, for about the same CPU time (docs/performance.md, "solve_batch's defaults for
+# long budgets"; tests/test_batch_precision.py). On an accelerator
 # the batch costs about what its rounds cost: the trial steps of all variants run in lock step.
 BATCH_CONFIG = SolverConfig(trials=32)
 
