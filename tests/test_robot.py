@@ -209,6 +209,10 @@ def test_manipulability_and_cost_terms(arm_cam, terms_cam, qs):
     np.testing.assert_allclose(j_m, 1.0 / man_ref, rtol=1e-4)
     g_ref, _ = mujoco_reference(arm_cam, qs)
     np.testing.assert_allclose(j_e, np.sum(g_ref ** 2, axis=1), rtol=1e-4)
+    # the public one-call form (arm, q) gives the same terms
+    j_m1, j_e1 = robot.cost_terms(arm_cam, qs)
+    np.testing.assert_allclose(j_m1, 1.0 / man_ref, rtol=1e-4)
+    np.testing.assert_allclose(j_e1, np.sum(g_ref ** 2, axis=1), rtol=1e-4)
 
 
 def test_manipulability_vanishes_at_singularity(arm_cam):
