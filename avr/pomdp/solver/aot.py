@@ -107,18 +107,19 @@ def _export(fn: Callable, args: Sequence, static: dict):
     leaves, treedef = jax.tree_util.tree_flatten(tuple(args))
     impls = [jax.random.key_impl(l) if _is_key(l) else None for l in leaves]
 
+    out_tree = []                     # fn's output structure, recorded while it is traced
+
     def flat_fn(*flat):
         ls = [jax.random.wrap_key_data(v, impl=i) if i is not None else v
               for v, i in zip(flat, impls)]
         out = fn(*jax.tree_util.tree_unflatten(treedef, ls), **static)
+        out_tree.append(jax.tree_util.tree_structure(out))
         return jax.tree_util.tree_leaves(out)
 
     specs = [jax.ShapeDtypeStruct(v.shape, v.dtype, weak_type=av[4])
              for v, av in zip(_to_flat(leaves), _flat_avals(leaves))]
     exported = jax.export.export(jax.jit(flat_fn))(*specs)
-    out_tree = jax.tree_util.tree_structure(
-        jax.eval_shape(lambda *a: fn(*a, **static), *args))
-    return exported.serialize(), pickle.dumps(out_tree)
+    return exported.serialize(), pickle.dumps(out_tree[-1])
 
 
 def compile_program(name: str, fn: Callable, args: Sequence, *, static: Optional[dict] = None,
